@@ -1,0 +1,108 @@
+"""Model configuration: one frozen dataclass whose defaults are the released outdoor model.
+
+Presets are plain functions (`outdoor`, `tiny`); override fields with `dataclasses.replace`.
+Every constant the official code hard-codes is a field here, with the official value as default
+(spec sections 1, 7-9).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class AdaMatcherConfig:
+    # --- backbone (ResNet-FPN, spec section 4) ---
+    initial_dim: int = 128  # stem width (conv1 7x7/2)
+    block_dims: tuple[int, int, int] = (128, 196, 256)  # widths of layer1/2/3 (1/2, 1/4, 1/8)
+    # --- feature interaction (FICAS / CFI, spec sections 5-7) ---
+    d_model: int = 256  # coarse token width (= block_dims[2])
+    nhead: int = 8  # heads of every attention layer (coarse and fine)
+    num_decoder_layers: int = 2  # co-visible query decoder depth
+    pe_max_shape: tuple[int, int] = (512, 512)  # positional-encoding table at 1/8 (images <= 4096 px)
+    # --- coarse adaptive assignment (spec section 8) ---
+    temperature: float = 0.1  # similarity temperature: sim = <f0, f1> / d_model / temperature
+    cas_threshold: float = 0.2  # a 1/8 cell is co-visible if cas > this
+    patch_fraction_threshold: float = 0.2  # a 1/32 patch is co-visible if (#co-visible cells)/16 > this
+    conf_threshold: float = 0.5  # overlap-score counting threshold on patch-summed probabilities
+    inference_conf_threshold: float = 0.5  # proposal threshold on the cell probability
+    patch_limit: int = 5  # many-to-one: each cell keeps at most this many partners (top-k)
+    max_scale: float = 5.0  # clamp of the estimated scale between the images
+    # --- fine refinement (spec section 9) ---
+    d_fine: int = 128  # 1/2-resolution feature width (= block_dims[0])
+    fine_groups: int = 32  # GroupNorm groups of the heatmap head
+    # --- static-shape execution (ours; no effect on the numbers) ---
+    max_matches: int = 4096  # match slots per pair; the most confident proposals are kept
+    # Heatmap canvas sizes: the refinement resamples the 5x5 window to nW = floor(5*scale) in [5, 25]
+    # samples (data dependent); it runs on the smallest canvas >= nW with masks, so the result is exact
+    # for every scale and the cost follows the scale. Must start at 5 and reach floor(5*max_scale).
+    fine_canvas_sizes: tuple[int, ...] = (5, 6, 7, 9, 12, 16, 20, 25)
+    fine_chunk: int = 512  # matches refined per step of the inference loop (only chunks holding
+    # valid matches are computed); the differentiable path refines every slot at once.
+    precision: str = "highest"  # jax.default_matmul_precision for every matmul/conv (parity needs f32)
+
+    def __post_init__(self):
+        if self.d_model != self.block_dims[2]:
+            raise ValueError(f"d_model ({self.d_model}) must equal block_dims[2] ({self.block_dims[2]})")
+        if self.d_fine != self.block_dims[0]:
+            raise ValueError(f"d_fine ({self.d_fine}) must equal block_dims[0] ({self.block_dims[0]})")
+        if self.d_model % self.nhead or self.d_fine % self.nhead:
+            raise ValueError("d_model and d_fine must be divisible by nhead")
+        if self.d_fine % self.fine_groups:
+            raise ValueError("d_fine must be divisible by fine_groups")
+        sizes = tuple(self.fine_canvas_sizes)
+        if not sizes or sizes[0] != 5 or list(sizes) != sorted(set(sizes)):
+            raise ValueError(f"fine_canvas_sizes must be increasing and start at 5, got {sizes}")
+        if sizes[-1] < int(5 * self.max_scale):
+            raise ValueError(
+                f"fine_canvas_sizes must reach floor(5*max_scale) = {int(5 * self.max_scale)}, got {sizes}"
+            )
+        if self.max_matches < 1 or self.fine_chunk < 1:
+            raise ValueError("max_matches and fine_chunk must be positive")
+
+    @property
+    def cas_hidden(self) -> int:
+        return self.d_model // 2
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> AdaMatcherConfig:
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - set(names))
+        if unknown:
+            raise ValueError(f"unknown AdaMatcherConfig keys: {unknown}")
+        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**kw)
+
+
+def outdoor(**overrides) -> AdaMatcherConfig:
+    """The released outdoor model (`configs/loftr/outdoor/loftr_ds_dense.py`)."""
+    return dataclasses.replace(AdaMatcherConfig(), **overrides)
+
+
+def tiny(**overrides) -> AdaMatcherConfig:
+    """A small network with the same structure, for tests and quick experiments."""
+    base = AdaMatcherConfig(
+        initial_dim=16,
+        block_dims=(16, 24, 32),
+        d_model=32,
+        nhead=4,
+        d_fine=16,
+        fine_groups=4,
+        max_matches=512,
+        fine_chunk=128,
+    )
+    return dataclasses.replace(base, **overrides)
+
+
+PRESETS = {"outdoor": outdoor, "tiny": tiny}
+
+

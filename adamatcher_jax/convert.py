@@ -1,0 +1,174 @@
+"""Official PyTorch checkpoint <-> our NNX parameters.
+
+Our module tree mirrors the official names: list indices stay indices and a `name_N` attribute is
+the official Sequential entry `name.N`. Leaves: conv / linear `kernel` <-> `weight` (HWIO <-> OIHW,
+[in, out] <-> [out, in]), norm `scale` <-> `weight`, BatchNorm `mean/var` <-> `running_mean/var`;
+`num_batches_tracked` is not used at inference and is dropped (exported as 0).
+
+Accepted files: `.npz` of arrays keyed by the official names (the format of
+`shared/reference/weights.npz`; needs no torch), and `.ckpt` / `.pth` / `.pt` (Lightning
+`state_dict` nesting and the `matcher.` prefix handled) when torch is installed.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from collections.abc import Mapping
+
+import numpy as np
+from flax import nnx
+
+from .config import AdaMatcherConfig
+from .nn.model import AdaMatcher
+
+_SEQ = re.compile(r"^(.*)_(\d+)$")
+_LEAF = {"kernel": "weight", "scale": "weight", "bias": "bias", "mean": "running_mean", "var": "running_var"}
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that does not fit the model: lists missing, unexpected and mis-shaped keys."""
+
+
+def torch_key(path: tuple) -> str:
+    """Our state path -> official state-dict key."""
+    parts = []
+    for seg in path[:-1]:
+        seg = str(seg)
+        m = _SEQ.match(seg)
+        parts.append(f"{m.group(1)}.{m.group(2)}" if m else seg)
+    leaf = str(path[-1])
+    if leaf == "feature_embed":  # nn.Embedding(1, d) stored as a plain parameter here
+        return ".".join([*parts, "feature_embed", "weight"])
+    return ".".join([*parts, _LEAF[leaf]])
+
+
+def _to_ours(leaf: str, w: np.ndarray) -> np.ndarray:
+    if leaf == "kernel" and w.ndim == 4:
+        return np.transpose(w, (2, 3, 1, 0))  # OIHW -> HWIO
+    if leaf == "kernel" and w.ndim == 2:
+        return w.T
+    return w
+
+
+def _to_torch(leaf: str, w: np.ndarray) -> np.ndarray:
+    if leaf == "kernel" and w.ndim == 4:
+        return np.transpose(w, (3, 2, 0, 1))
+    if leaf == "kernel" and w.ndim == 2:
+        return w.T
+    return w
+
+
+def _expected_torch_shape(leaf: str, shape: tuple) -> tuple:
+    if leaf == "kernel" and len(shape) == 4:
+        h, w, i, o = shape
+        return (o, i, h, w)
+    if leaf == "kernel" and len(shape) == 2:
+        return (shape[1], shape[0])
+    return tuple(shape)
+
+
+def strip_prefixes(sd: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Drop Lightning's `matcher.` (or DDP's `module.`) prefix."""
+    out = {}
+    for k, v in sd.items():
+        for p in ("matcher.", "module.", "model."):
+            if k.startswith(p):
+                k = k[len(p):]
+                break
+        out[k] = v
+    return out
+
+
+def load_official_into(model: AdaMatcher, state_dict: Mapping[str, np.ndarray], *, source: str = "state dict"):
+    """Copy official weights into `model` (in place). Raises CheckpointError listing every problem."""
+    sd = strip_prefixes(state_dict)
+    flat = nnx.to_flat_state(nnx.state(model))
+    missing, wrong, used = [], [], set()
+    new = []
+    for path, var in flat:
+        key = torch_key(path)
+        leaf = str(path[-1])
+        if key not in sd:
+            missing.append(key)
+            continue
+        w = np.asarray(sd[key])
+        want = _expected_torch_shape(leaf, var.shape)
+        if tuple(w.shape) != want:
+            wrong.append(f"{key}: checkpoint {tuple(w.shape)} vs model {want}")
+            continue
+        used.add(key)
+        new.append((path, _to_ours(leaf, w).astype(np.float32)))
+    unexpected = sorted(k for k in sd if k not in used and not k.endswith("num_batches_tracked"))
+    unexpected = [k for k in unexpected if k not in missing]
+    if missing or wrong or unexpected:
+        lines = [f"{source} does not fit the AdaMatcher architecture of this config:"]
+        if missing:
+            lines.append(f"  missing keys ({len(missing)}): " + ", ".join(missing[:20]) + (" ..." if len(missing) > 20 else ""))
+        if unexpected:
+            lines.append(f"  unexpected keys ({len(unexpected)}): " + ", ".join(unexpected[:20]) + (" ..." if len(unexpected) > 20 else ""))
+        if wrong:
+            lines.append(f"  wrong shapes ({len(wrong)}): " + "; ".join(wrong[:20]) + (" ..." if len(wrong) > 20 else ""))
+        raise CheckpointError("\n".join(lines))
+    state = nnx.state(model)
+    flat_vals = dict(new)
+    for path, var in nnx.to_flat_state(state):
+        var.value = flat_vals[path]
+    nnx.update(model, state)
+    return model
+
+
+def export_official(model: AdaMatcher) -> dict[str, np.ndarray]:
+    """Our parameters -> official state dict (numpy, float32; num_batches_tracked = 0)."""
+    out: dict[str, np.ndarray] = {}
+    for path, var in nnx.to_flat_state(nnx.state(model)):
+        leaf = str(path[-1])
+        key = torch_key(path)
+        out[key] = np.ascontiguousarray(_to_torch(leaf, np.asarray(var.value)))
+        if leaf == "mean":
+            out[key.replace("running_mean", "num_batches_tracked")] = np.array(0, np.int64)
+    return out
+
+
+def read_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read official weights from `.npz` (no torch needed) or `.ckpt` / `.pth` / `.pt` (torch)."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"weights file not found: {path}")
+    if os.path.isdir(path):
+        raise IsADirectoryError(f"weights path is a directory, expected a file: {path}")
+    ext = os.path.splitext(path)[1].lower()
+    if ext == ".npz":
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                sd = {k: z[k] for k in z.files}
+        except Exception as e:  # noqa: BLE001 - report any unreadable archive the same way
+            raise CheckpointError(f"cannot read {path} as an .npz of arrays: {e}") from e
+    elif ext in (".ckpt", ".pth", ".pt"):
+        try:
+            import torch  # optional extra: pip install adamatcher-jax[torch]
+        except ImportError as e:
+            raise ImportError(
+                f"reading {path} needs PyTorch (pip install 'adamatcher-jax[torch]'), "
+                "or convert it once to .npz with `adamatcher-jax convert` on a machine that has torch"
+            ) from e
+        obj = torch.load(path, map_location="cpu", weights_only=False)
+        if isinstance(obj, dict) and "state_dict" in obj:
+            obj = obj["state_dict"]
+        if not isinstance(obj, Mapping):
+            raise CheckpointError(f"{path} holds no state dict (found {type(obj).__name__})")
+        sd = {k: v.detach().cpu().numpy() for k, v in obj.items() if hasattr(v, "detach")}
+    else:
+        raise CheckpointError(f"unsupported weights format {ext!r} for {path}: use .npz, .ckpt, .pth or .pt")
+    return {k: (v.astype(np.float32) if v.dtype == np.float16 else v) for k, v in sd.items()}
+
+
+def load_official(path: str | os.PathLike, cfg: AdaMatcherConfig | None = None) -> AdaMatcher:
+    """Build a model from an official checkpoint or converted .npz."""
+    model = AdaMatcher(cfg or AdaMatcherConfig())
+    return load_official_into(model, read_state_dict(path), source=os.fspath(path))
+
+
+def save_npz(model: AdaMatcher, path: str | os.PathLike) -> None:
+    """Write our parameters in the official naming as .npz (float32)."""
+    np.savez(path, **export_official(model))

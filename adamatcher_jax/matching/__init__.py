@@ -1,0 +1,1 @@
+"""Pure matching math: positional encoding, adaptive assignment, refinement."""

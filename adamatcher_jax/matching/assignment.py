@@ -1,0 +1,212 @@
+"""Coarse adaptive assignment (paper section 3.3; spec section 8), as pure static-shape functions.
+
+Grids are flattened row-major: cell i = y * w + x on the 1/8 grid, patch k = py * (w/4) + px on the
+1/32 grid, sub-cell p = sy * 4 + sx inside a patch.
+
+Static form of the official proposals. In direction 1 (image-1 cells look for image-0 cells) a
+match (i, j) is proposed iff P1[i, j] > 0.5, the patch of i is co-visible and j is among the
+`patch_limit` largest entries of row i. A column of P1 sums to one, so each image-1 cell j has at
+most one such partner: the proposals have a dense form with one slot per query cell j
+(`Proposals`). Direction 0 mirrors this with P0 and one slot per image-0 cell.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+PATCH = 4  # 1/8 cells per 1/32 patch side (RESOLUTION 32 / 8)
+
+
+class CoarseScores(NamedTuple):
+    """Dense coarse scores of one pair.
+
+    sim [L0, L1]: similarity logits.
+    p1 [L0, L1]: softmax over image-0 cells (axis 0) -- per image-1 cell, where it lies in image 0.
+    p0 [L1, L0]: softmax over image-1 cells, transposed -- per image-0 cell, where it lies in image 1.
+    """
+
+    sim: jax.Array
+    p1: jax.Array
+    p0: jax.Array
+
+
+class Proposals(NamedTuple):
+    """Dense proposals of the chosen direction, one slot per query cell (padded to max(L0, L1)).
+
+    cell0, cell1 [Lq] int32: 1/8 cell indices in image 0 / image 1 (0 where invalid).
+    score [Lq]: the coarse probability of the pair; valid [Lq] bool.
+    """
+
+    cell0: jax.Array
+    cell1: jax.Array
+    score: jax.Array
+    valid: jax.Array
+
+
+class CoarseResult(NamedTuple):
+    """Coarse stage of one pair (spec 8.1-8.4).
+
+    covis_cells0 [h0, w0], covis_cells1 bool: cas > cas_threshold.
+    covis_patches0 [h0/4, w0/4], covis_patches1 bool: co-visible 1/32 patches.
+    patch_prob1 [K0, L1]: A1, P1 summed over the 16 sub-cells of each image-0 patch (clamped).
+    patch_prob0 [K1, L0]: A0, the same for P0 over image-1 patches.
+    overlap0, overlap1 []: s0, s1 (cells captured per matched patch).
+    direction [] int32: 1 if image-1 cells query image 0 (image 1 is the larger-scale one), else 0.
+    scale [] float32: clamp(ratio of overlap scores, 1, max_scale).
+    proposals: `Proposals` of that direction.
+    """
+
+    scores: CoarseScores
+    covis_cells0: jax.Array
+    covis_cells1: jax.Array
+    covis_patches0: jax.Array
+    covis_patches1: jax.Array
+    patch_prob1: jax.Array
+    patch_prob0: jax.Array
+    overlap0: jax.Array
+    overlap1: jax.Array
+    direction: jax.Array
+    scale: jax.Array
+    proposals: Proposals
+
+
+def coarse_scores(y0, y1, temperature: float) -> CoarseScores:
+    """Similarity <y0/sqrt(C), y1/sqrt(C)> / temperature and both softmaxes (no masking, as official)."""
+    c = y0.shape[-1]
+    norm = jnp.float32(c**0.5)
+    sim = jnp.einsum("ic,jc->ij", y0 / norm, y1 / norm) * jnp.float32(1.0 / temperature)
+    p1 = jax.nn.softmax(sim, axis=0)
+    p0 = jax.nn.softmax(sim, axis=1).T
+    return CoarseScores(sim, p1, p0)
+
+
+def to_patches(x, hw):
+    """[L, ...] on an (h, w) grid -> [K, 16, ...] grouped by 1/32 patch and sub-cell."""
+    h, w = hw
+    rest = x.shape[1:]
+    x = x.reshape(h // PATCH, PATCH, w // PATCH, PATCH, *rest)
+    x = jnp.moveaxis(x, 2, 1)  # [hp, wp, 4, 4, ...]
+    return x.reshape((h // PATCH) * (w // PATCH), PATCH * PATCH, *rest)
+
+
+def patch_of_cell(hw):
+    """Patch index of every cell [L] (static numpy-like int32 array)."""
+    h, w = hw
+    ys, xs = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
+    return ((ys // PATCH) * (w // PATCH) + xs // PATCH).reshape(-1).astype(jnp.int32)
+
+
+def covisible_patches(cas, mask_l0, cas_threshold: float, fraction_threshold: float):
+    """Cells with cas > threshold, and patches with more than `fraction` of their 16 cells co-visible."""
+    cells = cas > cas_threshold
+    h, w = cas.shape
+    count = to_patches(cells.reshape(-1, 1).astype(jnp.float32), (h, w))[..., 0].sum(axis=1)
+    count = count * mask_l0.reshape(-1).astype(jnp.float32)
+    patches = (count / 16.0) > fraction_threshold
+    return cells, patches.reshape(h // PATCH, w // PATCH)
+
+
+def patch_probabilities(p, hw_rows):
+    """A[k, j] = min(sum over the 16 sub-cells of patch k of p[cell, j], 1 - 1e-6); p is [L_rows, L_cols]."""
+    return jnp.minimum(to_patches(p, hw_rows).sum(axis=1), 1.0 - 1e-6)
+
+
+def overlap_score(patch_prob, covis_rows, col_mask, threshold: float):
+    """s = #{columns captured by a co-visible row patch} / max(#{row patches capturing any}, 1)."""
+    b = (patch_prob * col_mask[None, :].astype(patch_prob.dtype) > threshold) & covis_rows[:, None]
+    covered = jnp.sum(jnp.any(b, axis=0)).astype(jnp.float32)
+    npatch = jnp.maximum(jnp.sum(jnp.any(b, axis=1)), 1).astype(jnp.float32)
+    return covered / npatch
+
+
+def direction_and_scale(s0, s1, max_scale: float):
+    """Direction 1 iff s1 > s0 (ties -> 0); scale = clamp(ratio, 1, max) or max if the divisor is 0."""
+    d1 = s1 > s0
+    num = jnp.where(d1, s1, s0)
+    den = jnp.where(d1, s0, s1)
+    ratio = jnp.clip(num / jnp.where(den > 0, den, 1.0), 1.0, max_scale)
+    scale = jnp.where(den > 0, ratio, jnp.float32(max_scale))
+    return d1.astype(jnp.int32), scale.astype(jnp.float32)
+
+
+def dense_proposals(p, row_covis_cells, col_mask, k: int, threshold: float):
+    """Many-to-one proposals of one direction in dense per-column form.
+
+    p [Lr, Lc]: probabilities whose columns are the query cells (P1 for direction 1).
+    row_covis_cells [Lr] bool: row cell lies in a co-visible patch; col_mask [Lc] bool.
+    Returns (partner [Lc] int32 row index, score [Lc], valid [Lc] bool): column j is matched to row
+    partner[j] iff p[partner, j] > threshold and j is among the k largest entries of that row.
+    """
+    pm = p * col_mask[None, :].astype(p.dtype)
+    vals, inds = jax.lax.top_k(jax.lax.stop_gradient(pm), k)  # [Lr, k]
+    keep = (vals > threshold) & row_covis_cells[:, None]
+    lc = p.shape[1]
+    in_topk = jnp.zeros((lc,), jnp.int32).at[inds.reshape(-1)].max(keep.reshape(-1).astype(jnp.int32))
+    partner = jnp.argmax(jax.lax.stop_gradient(pm), axis=0).astype(jnp.int32)
+    score = jnp.take_along_axis(pm, partner[None, :], axis=0)[0]
+    valid = (in_topk > 0) & (score > threshold)
+    return partner, score, valid
+
+
+def _pad(x, n, value=0):
+    return jnp.pad(x, (0, n - x.shape[0]), constant_values=value)
+
+
+def coarse_assignment(
+    y0, y1, cas0, cas1, mask0_d8, mask1_d8, mask0_l0, mask1_l0, cfg, *, force_direction=None
+) -> CoarseResult:
+    """The coarse module at inference (spec 8.1-8.4) for one pair.
+
+    y0 [L0, C], y1 [L1, C]; cas [h, w]; mask_d8 [h, w] bool; mask_l0 [h/4, w/4] bool.
+    """
+    hw0, hw1 = cas0.shape, cas1.shape
+    l0, l1 = hw0[0] * hw0[1], hw1[0] * hw1[1]
+    scores = coarse_scores(y0, y1, cfg.temperature)
+    cells0, patches0 = covisible_patches(cas0, mask0_l0, cfg.cas_threshold, cfg.patch_fraction_threshold)
+    cells1, patches1 = covisible_patches(cas1, mask1_l0, cfg.cas_threshold, cfg.patch_fraction_threshold)
+    m0 = mask0_d8.reshape(-1)
+    m1 = mask1_d8.reshape(-1)
+    a1 = patch_probabilities(jax.lax.stop_gradient(scores.p1), hw0)  # [K0, L1]
+    a0 = patch_probabilities(jax.lax.stop_gradient(scores.p0), hw1)  # [K1, L0]
+    s1 = overlap_score(a1, patches0.reshape(-1), m1, cfg.conf_threshold)
+    s0 = overlap_score(a0, patches1.reshape(-1), m0, cfg.conf_threshold)
+    direction, scale = direction_and_scale(s0, s1, cfg.max_scale)
+    if force_direction is not None:
+        direction = jnp.asarray(force_direction, jnp.int32)
+
+    row_cov0 = patches0.reshape(-1)[patch_of_cell(hw0)]
+    row_cov1 = patches1.reshape(-1)[patch_of_cell(hw1)]
+    lq = max(l0, l1)
+    k = cfg.patch_limit
+    thr = cfg.inference_conf_threshold
+
+    def dir1():  # query = image-1 cell j, partner = image-0 cell
+        partner, score, valid = dense_proposals(scores.p1, row_cov0, m1, k, thr)
+        cell1 = jnp.arange(l1, dtype=jnp.int32)
+        return Proposals(_pad(partner, lq), _pad(cell1, lq), _pad(score, lq), _pad(valid, lq, False))
+
+    def dir0():  # query = image-0 cell i, partner = image-1 cell
+        partner, score, valid = dense_proposals(scores.p0, row_cov1, m0, k, thr)
+        cell0 = jnp.arange(l0, dtype=jnp.int32)
+        return Proposals(_pad(cell0, lq), _pad(partner, lq), _pad(score, lq), _pad(valid, lq, False))
+
+    proposals = jax.lax.cond(direction == 1, dir1, dir0)
+    return CoarseResult(
+        scores, cells0, cells1, patches0, patches1, a1, a0, s0, s1, direction, scale, proposals
+    )
+
+
+def select_slots(proposals: Proposals, max_matches: int):
+    """Keep the `max_matches` most confident valid proposals (valid first, by descending score).
+
+    Returns (Proposals with min(max_matches, Lq) slots, num_proposals [] int32).
+    """
+    lq = proposals.valid.shape[0]
+    k = min(max_matches, lq)
+    key = jnp.where(proposals.valid, jax.lax.stop_gradient(proposals.score), -1.0)
+    _, idx = jax.lax.top_k(key, k)
+    sel = Proposals(*(x[idx] for x in proposals))
+    return sel, jnp.sum(proposals.valid).astype(jnp.int32)

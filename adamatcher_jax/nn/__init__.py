@@ -1,0 +1,1 @@
+"""Parameter-owning NNX modules (backbone, attention, interaction, fine head, model)."""

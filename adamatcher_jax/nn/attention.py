@@ -1,0 +1,126 @@
+"""Linear attention and the encoder / decoder layers of AdaMatcher (spec section 6).
+
+All functions accept any number of leading batch axes: tokens are [..., L, C].
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from .layers import layer_norm, linear
+
+
+def linear_attention(q, k, v, q_mask=None, kv_mask=None, eps: float = 1e-6):
+    """Linear attention (Katharopoulos et al.) with the elu+1 feature map.
+
+    q: [..., L, H, D]; k, v: [..., S, H, D]; masks [..., L] / [..., S] (bool). A masked query gets 0.
+    `V / S ... * S` mirrors the official code (they cancel except for rounding and eps).
+    """
+    qf = jax.nn.elu(q) + 1.0
+    kf = jax.nn.elu(k) + 1.0
+    if q_mask is not None:
+        qf = qf * q_mask[..., :, None, None].astype(qf.dtype)
+    if kv_mask is not None:
+        m = kv_mask[..., :, None, None].astype(kf.dtype)
+        kf = kf * m
+        v = v * m
+    s = v.shape[-3]
+    v = v / s
+    kv = jnp.einsum("...shd,...shv->...hdv", kf, v)
+    z = 1.0 / (jnp.einsum("...lhd,...hd->...lh", qf, jnp.sum(kf, axis=-3)) + eps)
+    out = jnp.einsum("...lhd,...hdv,...lh->...lhv", qf, kv, z) * s
+    return out
+
+
+def _heads(x, nhead):
+    return x.reshape(*x.shape[:-1], nhead, x.shape[-1] // nhead)
+
+
+def _merge_heads(x):
+    return x.reshape(*x.shape[:-2], x.shape[-2] * x.shape[-1])
+
+
+class EncoderLayer(nnx.Module):
+    """Pre-norm linear-attention layer with separate query/source norms and a 2x GELU FFN."""
+
+    def __init__(self, d: int, nhead: int, *, rngs: nnx.Rngs):
+        self.nhead = nhead
+        self.q_proj = linear(d, d, rngs=rngs)
+        self.k_proj = linear(d, d, rngs=rngs)
+        self.v_proj = linear(d, d, rngs=rngs)
+        self.merge = linear(d, d, rngs=rngs)
+        self.mlp_0 = linear(d, 2 * d, rngs=rngs)
+        self.mlp_2 = linear(2 * d, d, rngs=rngs)
+        self.pre_norm_q = layer_norm(d, rngs=rngs)
+        self.pre_norm_kv = layer_norm(d, rngs=rngs)
+        self.norm2 = layer_norm(d, rngs=rngs)
+
+    def __call__(self, x, source, x_mask=None, source_mask=None):
+        q = self.pre_norm_q(x)
+        kv = self.pre_norm_kv(source)
+        msg = linear_attention(
+            _heads(self.q_proj(q), self.nhead),
+            _heads(self.k_proj(kv), self.nhead),
+            _heads(self.v_proj(kv), self.nhead),
+            x_mask,
+            source_mask,
+        )
+        x = x + self.merge(_merge_heads(msg))
+        h = jax.nn.gelu(self.mlp_0(self.norm2(x)), approximate=False)
+        return x + self.mlp_2(h)
+
+
+class MultiHeadAttention(nnx.Module):
+    """Decoder attention: biased projections, linear attention, bias-free merge, no norms."""
+
+    def __init__(self, d: int, nhead: int, *, rngs: nnx.Rngs):
+        self.nhead = nhead
+        self.q_proj = linear(d, d, bias=True, rngs=rngs)
+        self.k_proj = linear(d, d, bias=True, rngs=rngs)
+        self.v_proj = linear(d, d, bias=True, rngs=rngs)
+        self.merge = linear(d, d, rngs=rngs)
+
+    def __call__(self, q, k, v, kv_mask=None):
+        msg = linear_attention(
+            _heads(self.q_proj(q), self.nhead),
+            _heads(self.k_proj(k), self.nhead),
+            _heads(self.v_proj(v), self.nhead),
+            None,
+            kv_mask,
+        )
+        return self.merge(_merge_heads(msg))
+
+
+class DecoderLayer(nnx.Module):
+    """DETR-like pre-norm decoder layer with a ReLU FFN (spec 6.4)."""
+
+    def __init__(self, d: int, nhead: int, *, rngs: nnx.Rngs):
+        self.self_attn = MultiHeadAttention(d, nhead, rngs=rngs)
+        self.multihead_attn = MultiHeadAttention(d, nhead, rngs=rngs)
+        self.mlp_0 = linear(d, 2 * d, rngs=rngs)
+        self.mlp_2 = linear(2 * d, d, rngs=rngs)
+        self.norm1 = layer_norm(d, rngs=rngs)
+        self.norm2 = layer_norm(d, rngs=rngs)
+        self.norm3 = layer_norm(d, rngs=rngs)
+
+    def __call__(self, tgt, memory, pos, memory_mask=None):
+        t2 = self.norm1(tgt)
+        qk = t2 + pos
+        tgt = tgt + self.self_attn(qk, qk, t2)
+        t2 = self.norm2(tgt)
+        tgt = tgt + self.multihead_attn(t2 + pos, memory, memory, memory_mask)
+        return tgt + self.mlp_2(jax.nn.relu(self.mlp_0(self.norm3(tgt))))
+
+
+class TransformerDecoder(nnx.Module):
+    def __init__(self, d: int, nhead: int, num_layers: int, *, rngs: nnx.Rngs):
+        self.layers = nnx.List([DecoderLayer(d, nhead, rngs=rngs) for _ in range(num_layers)])
+
+    def __call__(self, tgt, memory, pos, memory_mask=None):
+        outs = []
+        for layer in self.layers:
+            tgt = layer(tgt, memory, pos, memory_mask)
+            outs.append(tgt)
+        return tgt, outs

@@ -1,0 +1,159 @@
+"""Fine module parameters and the per-match network (spec section 9).
+
+`FineModule.refine` takes cells of both images for K match slots and returns the sub-pixel
+offsets in the refined image. The heavy part (window attention and heatmap head) is applied
+chunk by chunk; at inference only chunks that hold valid matches are computed (a while loop), in
+differentiable mode every slot is refined in one static pass (reverse-mode friendly).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from ..matching import refinement as R
+from .attention import EncoderLayer
+from .layers import GroupNorm, conv, linear
+
+
+class FineOutput(NamedTuple):
+    """Refinement of K match slots.
+
+    rel [K, 2]: expectation in [-1, 1] (x, y) of the refined image's heatmap.
+    std [K]: sum of the x and y standard deviations of the heatmap.
+    """
+
+    rel: jax.Array
+    std: jax.Array
+
+
+class FineIntermediates(NamedTuple):
+    """Per-match tensors of the fine stage (for inspection and parity tests).
+
+    win_query, win_other [K, 25, C]: raw 5x5 windows; merged_query, merged_other: after merge_feat;
+    self_query, self_other: after the self layer; att_query, att_other: after the cross layer;
+    aligned [K, c, c, C]; heatmap_logits, heatmap [K, c, c] on canvas c (zero beyond nW).
+    """
+
+    win_query: jax.Array
+    win_other: jax.Array
+    merged_query: jax.Array
+    merged_other: jax.Array
+    self_query: jax.Array
+    self_other: jax.Array
+    att_query: jax.Array
+    att_other: jax.Array
+    aligned: jax.Array
+    heatmap_logits: jax.Array
+    heatmap: jax.Array
+
+
+class FeatureAttention(nnx.Module):
+    def __init__(self, d: int, nhead: int, *, rngs: nnx.Rngs):
+        self.layers = nnx.List([EncoderLayer(d, nhead, rngs=rngs), EncoderLayer(d, nhead, rngs=rngs)])
+
+
+class FineModule(nnx.Module):
+    def __init__(self, d_coarse: int, d: int, nhead: int, groups: int, *, rngs: nnx.Rngs):
+        self.attention = FeatureAttention(d, nhead, rngs=rngs)
+        self.down_proj = linear(d_coarse, d, bias=True, rngs=rngs)
+        self.merge_feat = linear(2 * d, d, bias=True, rngs=rngs)
+        self.heatmap_conv_0 = conv(d, d, 3, bias=True, rngs=rngs)
+        self.heatmap_conv_1 = GroupNorm(groups, d)
+        self.heatmap_conv_3 = conv(d, 1, 1, bias=True, rngs=rngs)
+
+    def head(self, sim, mask):
+        """Heatmap logits [K, c, c] from correlation maps [K, c, c, C] (mask: valid region)."""
+        h = self.heatmap_conv_0(sim)
+        h = jax.nn.relu(self.heatmap_conv_1(h, mask))
+        return self.heatmap_conv_3(h)[..., 0]
+
+    def merge(self, win, coarse_token):
+        """merge_feat(cat([window, repeat(down_proj(token))])) computed without the repeat."""
+        d = win.shape[-1]
+        kernel = self.merge_feat.kernel[...]
+        fc = self.down_proj(coarse_token)
+        return win @ kernel[:d] + (fc @ kernel[d:] + self.merge_feat.bias[...])[:, None, :]
+
+    def windows(self, f2_0, f2_1, y0, y1, cell0, cell1, w0: int, w1: int, direction):
+        """Merged windows of both images; returns (query, other) according to the direction."""
+        win0 = R.gather_windows(f2_0, cell0, w0)
+        win1 = R.gather_windows(f2_1, cell1, w1)
+        m0 = self.merge(win0, y0[cell0])
+        m1 = self.merge(win1, y1[cell1])
+        d1 = direction == 1
+        q = jnp.where(d1, m1, m0)
+        o = jnp.where(d1, m0, m1)
+        return (jnp.where(d1, win1, win0), jnp.where(d1, win0, win1)), (q, o)
+
+    def attend(self, q, o):
+        sa, ca = self.attention.layers
+        q = sa(q, q)
+        o = sa(o, o)
+        q_self, o_self = q, o
+        q = ca(q, o)
+        o = ca(o, q)  # sequential: uses the updated query
+        return (q_self, o_self), (q, o)
+
+    def chunk(self, f2_0, f2_1, y0, y1, cell0, cell1, w0, w1, direction, nw, canvas: int):
+        _, (q, o) = self.windows(f2_0, f2_1, y0, y1, cell0, cell1, w0, w1, direction)
+        _, (q, o) = self.attend(q, o)
+        rel, std, *_ = R.heatmap_expectation(self.head, o, q[:, (R.WINDOW**2) // 2], nw, canvas)
+        return rel, std
+
+    def intermediates(self, f2_0, f2_1, y0, y1, cell0, cell1, w0, w1, direction, nw, canvas: int):
+        """Everything the fine stage computes for K slots (static canvas; for inspection/tests)."""
+        (wq, wo), (q, o) = self.windows(f2_0, f2_1, y0, y1, cell0, cell1, w0, w1, direction)
+        (qs, os_), (qa, oa) = self.attend(q, o)
+        centre = qa[:, (R.WINDOW**2) // 2]
+        rel, std, heat, aligned, logits = R.heatmap_expectation(self.head, oa, centre, nw, canvas)
+        inter = FineIntermediates(wq, wo, q, o, qs, os_, qa, oa, aligned, logits, heat)
+        return FineOutput(rel, std), inter
+
+    def refine(
+        self, f2_0, f2_1, y0, y1, cell0, cell1, w0: int, w1: int, direction, scale, num_valid,
+        *, canvas_sizes, chunk: int, differentiable: bool = False,
+    ) -> FineOutput:
+        """Refine K slots. Slots [0, num_valid) must hold the valid matches (invalid ones follow).
+
+        f2_i [H/2, W/2, C]; y_i [L_i, Cc]; cell_i [K] int32; direction [] int32; scale [] f32.
+        """
+        k = cell0.shape[0]
+        nw = R.window_size(scale)
+        n_chunks = -(-k // chunk)
+        kp = n_chunks * chunk
+        c0 = jnp.pad(cell0, (0, kp - k))
+        c1 = jnp.pad(cell1, (0, kp - k))
+        args = (f2_0, f2_1, y0, y1)
+
+        def branch(canvas):
+            if differentiable:
+                def run():
+                    return self.chunk(*args, c0, c1, w0, w1, direction, nw, canvas)
+                return run
+
+            def run():
+                def body(state):
+                    i, rel, std = state
+                    s = i * chunk
+                    cc0 = jax.lax.dynamic_slice(c0, (s,), (chunk,))
+                    cc1 = jax.lax.dynamic_slice(c1, (s,), (chunk,))
+                    r, d = self.chunk(*args, cc0, cc1, w0, w1, direction, nw, canvas)
+                    rel = jax.lax.dynamic_update_slice(rel, r, (s, 0))
+                    std = jax.lax.dynamic_update_slice(std, d, (s,))
+                    return i + 1, rel, std
+
+                needed = (num_valid + chunk - 1) // chunk
+                init = (jnp.int32(0), jnp.zeros((kp, 2), jnp.float32), jnp.zeros((kp,), jnp.float32))
+                _, rel, std = jax.lax.while_loop(lambda st: st[0] < needed, body, init)
+                return rel, std
+
+            return run
+
+        branches = [branch(c) for c in canvas_sizes]
+        idx = R.canvas_index(nw, canvas_sizes)
+        rel, std = jax.lax.switch(idx, branches)
+        return FineOutput(rel[:k], std[:k])

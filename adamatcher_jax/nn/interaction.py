@@ -1,0 +1,100 @@
+"""Co-visible feature interaction (FICAS, the paper's CFI module) and co-visible area
+segmentation (paper section 3.2; spec section 7).
+
+Per pair, tokens are [L, C] (flattened row-major 1/8 grid); masks are [L] bool.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from .attention import EncoderLayer, TransformerDecoder
+from .layers import conv
+
+
+class InteractionOutput(NamedTuple):
+    """FICAS results for one pair.
+
+    y0 [L0, C], y1 [L1, C]: output tokens (coarse matching, fine coarse features).
+    cas0 [h0, w0], cas1 [h1, w1]: co-visibility probabilities of the 1/8 cells.
+    x0_mid, x1_mid [L, C]: tokens after the stage-2 cross layer (CAS input).
+    hs0, hs1 [1, C]: co-visible queries after stage 2.
+    query0, query1 [1, C]: decoded co-visible queries (before stage 2).
+    cas_logit0/1 [h, w]: CAS conv-head logits; attn_mask0/1 [h, w]: sigmoid(<hs, x_mid>) (* mask).
+    mem0, mem1 [L, C]: tokens after stage 1 (the decoder memory).
+    """
+
+    y0: jax.Array
+    y1: jax.Array
+    cas0: jax.Array
+    cas1: jax.Array
+    x0_mid: jax.Array
+    x1_mid: jax.Array
+    hs0: jax.Array
+    hs1: jax.Array
+    query0: jax.Array
+    query1: jax.Array
+    cas_logit0: jax.Array
+    cas_logit1: jax.Array
+    attn_mask0: jax.Array
+    attn_mask1: jax.Array
+    mem0: jax.Array
+    mem1: jax.Array
+
+
+class CASHead(nnx.Module):
+    """conv3x3(d -> d/2) + ReLU + conv3x3(d/2 -> 1), both with bias (`cas_module.block.{0,2}`)."""
+
+    def __init__(self, d: int, *, rngs: nnx.Rngs):
+        self.block_0 = conv(d, d // 2, 3, bias=True, rngs=rngs)
+        self.block_2 = conv(d // 2, 1, 3, bias=True, rngs=rngs)
+
+    def __call__(self, x):
+        return self.block_2(jax.nn.relu(self.block_0(x)))[..., 0]
+
+
+class FeatureInteraction(nnx.Module):
+    def __init__(self, d: int, nhead: int, num_decoder_layers: int, *, rngs: nnx.Rngs):
+        self.layers1 = nnx.List([EncoderLayer(d, nhead, rngs=rngs) for _ in range(2)])
+        self.feature_embed = nnx.Param(jax.random.normal(rngs.params(), (1, d), jnp.float32) * 0.01)
+        self.decoder = TransformerDecoder(d, nhead, num_decoder_layers, rngs=rngs)
+        self.layers2 = nnx.List([EncoderLayer(d, nhead, rngs=rngs)])
+        self.layers3 = nnx.List([EncoderLayer(d, nhead, rngs=rngs) for _ in range(2)])
+        self.cas_module = CASHead(d, rngs=rngs)
+
+    def _self_cross(self, layers, x0, x1, m0, m1):
+        sa, ca = layers
+        x0, x1 = sa(x0, x0, m0, m0), sa(x1, x1, m1, m1)
+        return ca(x0, x1, m0, m1), ca(x1, x0, m1, m0)  # simultaneous update
+
+    def __call__(self, x0, x1, hw0, hw1, m0, m1) -> InteractionOutput:
+        """x0 [L0, C], x1 [L1, C] (features + PE); hw = (h, w) of the 1/8 grids; m = [L] bool masks."""
+        x0, x1 = self._self_cross(self.layers1, x0, x1, m0, m1)
+        pos = self.feature_embed[...]
+        tgt = jnp.zeros_like(pos)
+        q0, _ = self.decoder(tgt, x0, pos, m0)
+        q1, _ = self.decoder(tgt, x1, pos, m1)
+        (enc2,) = self.layers2
+        x0_mid = enc2(x0, q1, m0, None)
+        hs1 = enc2(q1, x0, None, m0)
+        x1_mid = enc2(x1, q0, m1, None)
+        hs0 = enc2(q0, x1, None, m1)
+        y0, y1 = self._self_cross(self.layers3, x0_mid, x1_mid, m0, m1)
+
+        cas0, logit0, att0 = self._cas(x0_mid, hs0, hw0, m0)
+        cas1, logit1, att1 = self._cas(x1_mid, hs1, hw1, m1)
+        return InteractionOutput(
+            y0, y1, cas0, cas1, x0_mid, x1_mid, hs0, hs1, q0, q1, logit0, logit1, att0, att1, x0, x1
+        )
+
+    def _cas(self, x_mid, hs, hw, mask):
+        h, w = hw
+        x = x_mid.reshape(h, w, -1)
+        m = mask.reshape(h, w).astype(x.dtype)
+        attn = jax.nn.sigmoid(jnp.einsum("qc,hwc->qhw", hs, x)[0]) * m
+        logit = self.cas_module(x * attn[..., None] + x)
+        return jax.nn.sigmoid(logit) * m, logit, attn

@@ -1,0 +1,97 @@
+"""Small building blocks with PyTorch-identical numerics (padding, eps, variance formulas).
+
+Flax defaults differ from PyTorch in ways that matter for parity: LayerNorm eps 1e-6 and the
+"fast" E[x^2]-E[x]^2 variance. Everything here uses eps 1e-5 and the two-pass variance.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import jax.numpy as jnp
+from flax import nnx
+
+
+def conv(cin: int, cout: int, k: int, stride: int = 1, *, bias: bool = False, rngs: nnx.Rngs) -> nnx.Conv:
+    """PyTorch-style Conv2d (symmetric zero padding k//2) on NHWC tensors."""
+    p = k // 2
+    return nnx.Conv(
+        cin, cout, (k, k), strides=stride, padding=((p, p), (p, p)), use_bias=bias, rngs=rngs
+    )
+
+
+def linear(cin: int, cout: int, *, bias: bool = False, rngs: nnx.Rngs) -> nnx.Linear:
+    return nnx.Linear(cin, cout, use_bias=bias, rngs=rngs)
+
+
+def layer_norm(d: int, *, rngs: nnx.Rngs) -> nnx.LayerNorm:
+    return nnx.LayerNorm(d, epsilon=1e-5, use_fast_variance=False, rngs=rngs)
+
+
+def batch_norm(d: int, *, rngs: nnx.Rngs) -> nnx.BatchNorm:
+    # PyTorch momentum 0.1 on the new statistic == flax momentum 0.9 on the old one.
+    return nnx.BatchNorm(
+        d, use_running_average=True, momentum=0.9, epsilon=1e-5, use_fast_variance=False, rngs=rngs
+    )
+
+
+class GroupNorm(nnx.Module):
+    """GroupNorm parameters; the (optionally masked) normalisation is `group_norm` below."""
+
+    def __init__(self, num_groups: int, num_channels: int):
+        self.num_groups = num_groups
+        self.scale = nnx.Param(jnp.ones((num_channels,), jnp.float32))
+        self.bias = nnx.Param(jnp.zeros((num_channels,), jnp.float32))
+
+    def __call__(self, x, mask=None):
+        return group_norm(x, self.scale[...], self.bias[...], self.num_groups, mask)
+
+
+def group_norm(x, scale, bias, num_groups: int, mask=None, eps: float = 1e-5):
+    """GroupNorm over the spatial axes of x [..., H, W, C]; `mask` [H, W] restricts the statistics.
+
+    Two-pass biased variance as torch.nn.GroupNorm (values reach 1e5 in the heatmap head, where the
+    one-pass formula loses precision).
+    """
+    *lead, h, w, c = x.shape
+    g = x.reshape(*lead, h, w, num_groups, c // num_groups)
+    if mask is None:
+        m = jnp.ones((h, w), x.dtype)
+    else:
+        m = mask.astype(x.dtype)
+    m = m[:, :, None, None]
+    n = jnp.sum(m) * (c // num_groups)
+    axes = (-4, -3, -1)
+    mean = jnp.sum(g * m, axis=axes, keepdims=True) / n
+    d = (g - mean) * m
+    var = jnp.sum(d * d, axis=axes, keepdims=True) / n
+    y = (g - mean) * (1.0 / jnp.sqrt(var + eps))
+    return y.reshape(x.shape) * scale + bias
+
+
+def _align_corners_taps(n_in: int, n_out: int):
+    """Source taps of PyTorch bilinear interpolation with align_corners=True (float32 arithmetic)."""
+    if n_out > 1:
+        ratio = np.float32(n_in - 1) / np.float32(n_out - 1)
+    else:
+        ratio = np.float32(0)
+    src = (ratio * np.arange(n_out, dtype=np.float32)).astype(np.float32)
+    i0 = np.minimum(np.floor(src).astype(np.int64), n_in - 1)
+    lam1 = np.clip(src - i0.astype(np.float32), 0, 1).astype(np.float32)
+    lam0 = (np.float32(1) - lam1).astype(np.float32)
+    i1 = i0 + (i0 < n_in - 1)
+    return i0, i1, lam0, lam1
+
+
+def resize_bilinear_align_corners(x, out_h: int, out_w: int):
+    """Bilinear resize of x [..., H, W, C] with align_corners=True (`jax.image.resize` uses
+    half-pixel centres and cannot reproduce PyTorch here)."""
+    h, w = x.shape[-3], x.shape[-2]
+    y0, y1, ly0, ly1 = _align_corners_taps(h, out_h)
+    x0, x1, lx0, lx1 = _align_corners_taps(w, out_w)
+    r0 = jnp.take(x, y0, axis=-3)
+    r1 = jnp.take(x, y1, axis=-3)
+    lx0 = jnp.asarray(lx0)[:, None]
+    lx1 = jnp.asarray(lx1)[:, None]
+    top = lx0 * jnp.take(r0, x0, axis=-2) + lx1 * jnp.take(r0, x1, axis=-2)
+    bot = lx0 * jnp.take(r1, x0, axis=-2) + lx1 * jnp.take(r1, x1, axis=-2)
+    return jnp.asarray(ly0)[:, None, None] * top + jnp.asarray(ly1)[:, None, None] * bot

@@ -1,0 +1,165 @@
+"""The AdaMatcher model (NNX): backbone -> feature interaction -> adaptive assignment ->
+scale-aligned refinement, for one image pair with static shapes.
+
+`AdaMatcher.__call__` works on one pair (no batch axis); use `adamatcher_jax.functional` for a
+pure (variables, images) -> Matches function that jits, vmaps over pairs and differentiates.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from ..config import AdaMatcherConfig
+from ..matching import assignment as A
+from ..matching.position import sine_position_table
+from ..types import Features, Intermediates, Matches
+from .backbone import ResNetFPN
+from .fine import FineModule
+from .interaction import FeatureInteraction
+
+DF = 32  # image sides must be multiples of the 1/32 patch size
+
+
+def check_image(name: str, image, mask=None, scale=None):
+    """Shape/dtype checks of the low-level API; raises ValueError naming the problem."""
+    shape = getattr(image, "shape", None)
+    if shape is None or len(shape) != 3:
+        raise ValueError(f"{name} must be an [H, W, 3] RGB array, got shape {shape}")
+    h, w, c = shape
+    if c != 3:
+        raise ValueError(f"{name} must have 3 channels (RGB) in the last axis, got shape {tuple(shape)}")
+    if not jnp.issubdtype(image.dtype, jnp.floating):
+        raise ValueError(f"{name} must be floating point in [0, 1] (uint8 / 255), got dtype {image.dtype}")
+    if h % DF or w % DF or h == 0 or w == 0:
+        raise ValueError(
+            f"{name} is {h}x{w}; height and width must be positive multiples of {DF} at this level "
+            "(use adamatcher_jax.match_images, which pads or resizes)"
+        )
+    if mask is not None and tuple(mask.shape) != (h, w):
+        raise ValueError(f"mask for {name} must have shape {(h, w)}, got {tuple(mask.shape)}")
+    if scale is not None and tuple(jnp.shape(scale)) != (2,):
+        raise ValueError(f"scale for {name} must have shape (2,) = (sx, sy), got {tuple(jnp.shape(scale))}")
+
+
+class AdaMatcher(nnx.Module):
+    def __init__(self, cfg: AdaMatcherConfig | None = None, *, rngs: nnx.Rngs | None = None):
+        cfg = cfg or AdaMatcherConfig()
+        rngs = rngs or nnx.Rngs(0)
+        self.cfg = cfg
+        self.backbone = ResNetFPN(cfg.initial_dim, cfg.block_dims, rngs=rngs)
+        self.feature_interaction = FeatureInteraction(cfg.d_model, cfg.nhead, cfg.num_decoder_layers, rngs=rngs)
+        self.fine_module = FineModule(cfg.d_model, cfg.d_fine, cfg.nhead, cfg.fine_groups, rngs=rngs)
+
+    # ---------------------------------------------------------------- stages
+    def features(self, image0, image1) -> Features:
+        """Backbone on both images (batched together when the sizes agree)."""
+        if image0.shape == image1.shape:
+            f8, f2 = self.backbone(jnp.stack([image0, image1]))
+            return Features(f8[0], f2[0], f8[1], f2[1])
+        f8_0, f2_0 = self.backbone(image0[None])
+        f8_1, f2_1 = self.backbone(image1[None])
+        return Features(f8_0[0], f2_0[0], f8_1[0], f2_1[0])
+
+    def interact(self, f8_0, f8_1, mask0_d8, mask1_d8):
+        h0, w0, c = f8_0.shape
+        h1, w1, _ = f8_1.shape
+        x0 = (f8_0 + sine_position_table(h0, w0, c)).reshape(h0 * w0, c)
+        x1 = (f8_1 + sine_position_table(h1, w1, c)).reshape(h1 * w1, c)
+        return self.feature_interaction(x0, x1, (h0, w0), (h1, w1), mask0_d8.reshape(-1), mask1_d8.reshape(-1))
+
+    # ---------------------------------------------------------------- forward
+    def __call__(
+        self,
+        image0,
+        image1,
+        mask0=None,
+        mask1=None,
+        scale0=None,
+        scale1=None,
+        *,
+        differentiable: bool = False,
+        return_intermediates: bool = False,
+    ):
+        """Match one pair.
+
+        image0 [H0, W0, 3], image1 [H1, W1, 3]: RGB float in [0, 1], sides multiples of 32.
+        mask0/1 [H, W] bool: valid pixels of padded images (None = all valid).
+        scale0/1 [2]: (w_orig / w_input, h_orig / h_input) to express keypoints in original pixels.
+        differentiable: refine every slot in one static pass (reverse-mode differentiable)
+            instead of the inference loop that skips empty chunks.
+        Returns `Matches` (and `Intermediates` if return_intermediates).
+        """
+        cfg = self.cfg
+        check_image("image0", image0, mask0, scale0)
+        check_image("image1", image1, mask1, scale1)
+        with jax.default_matmul_precision(cfg.precision):
+            return self._forward(image0, image1, mask0, mask1, scale0, scale1, differentiable, return_intermediates)
+
+    def _forward(self, image0, image1, mask0, mask1, scale0, scale1, differentiable, return_intermediates):
+        cfg = self.cfg
+        image0 = image0.astype(jnp.float32)
+        image1 = image1.astype(jnp.float32)
+        (H0, W0), (H1, W1) = image0.shape[:2], image1.shape[:2]
+        mask0 = jnp.ones((H0, W0), bool) if mask0 is None else jnp.asarray(mask0, bool)
+        mask1 = jnp.ones((H1, W1), bool) if mask1 is None else jnp.asarray(mask1, bool)
+        scale0 = jnp.ones((2,), jnp.float32) if scale0 is None else jnp.asarray(scale0, jnp.float32)
+        scale1 = jnp.ones((2,), jnp.float32) if scale1 is None else jnp.asarray(scale1, jnp.float32)
+        m0_d8, m1_d8 = mask0[::8, ::8], mask1[::8, ::8]  # nearest: mask[8y, 8x]
+        m0_l0, m1_l0 = mask0[::32, ::32], mask1[::32, ::32]
+
+        feats = self.features(image0, image1)
+        inter = self.interact(feats.f8_0, feats.f8_1, m0_d8, m1_d8)
+        coarse = A.coarse_assignment(inter.y0, inter.y1, inter.cas0, inter.cas1, m0_d8, m1_d8, m0_l0, m1_l0, cfg)
+        slots, num = A.select_slots(coarse.proposals, cfg.max_matches)
+        w0, w1 = W0 // 8, W1 // 8
+        fine = self.fine_module.refine(
+            feats.f2_0, feats.f2_1, inter.y0, inter.y1, slots.cell0, slots.cell1, w0, w1,
+            coarse.direction, coarse.scale, jnp.minimum(num, slots.valid.shape[0]),
+            canvas_sizes=cfg.fine_canvas_sizes, chunk=cfg.fine_chunk, differentiable=differentiable,
+        )
+        matches = assemble_matches(slots, fine, coarse, inter, num, w0, w1, scale0, scale1, cfg.max_matches)
+        if return_intermediates:
+            return matches, Intermediates(feats, inter, coarse, slots, fine)
+        return matches
+
+
+def cell_xy(cells, w: int):
+    return jnp.stack([cells % w, cells // w], axis=-1).astype(jnp.float32)
+
+
+def assemble_matches(slots, fine, coarse, inter, num, w0: int, w1: int, scale0, scale1, max_matches: int):
+    """Final keypoints (spec section 10): the query keeps 8 * cell, the refined side gets
+    (4 * cell + 2 * rel) * 2, both times scale0/1; padded to `max_matches` slots."""
+    d1 = coarse.direction == 1
+    p0 = cell_xy(slots.cell0, w0)
+    p1 = cell_xy(slots.cell1, w1)
+    ref0 = (4.0 * p0 + 2.0 * fine.rel) * 2.0
+    ref1 = (4.0 * p1 + 2.0 * fine.rel) * 2.0
+    k0 = jnp.where(d1, ref0, 8.0 * p0) * scale0
+    k1 = jnp.where(d1, 8.0 * p1, ref1) * scale1
+    valid = slots.valid & jnp.all(jnp.isfinite(k0), -1) & jnp.all(jnp.isfinite(k1), -1)
+    valid = valid & jnp.isfinite(fine.std) & jnp.isfinite(slots.score)
+    v2 = valid[:, None]
+    pad = max_matches - valid.shape[0]
+
+    def fit(x, fill=0):
+        return jnp.pad(x, [(0, pad)] + [(0, 0)] * (x.ndim - 1), constant_values=fill) if pad > 0 else x
+
+    return Matches(
+        keypoints0=fit(jnp.where(v2, k0, 0.0)),
+        keypoints1=fit(jnp.where(v2, k1, 0.0)),
+        confidence=fit(jnp.where(valid, slots.score, 0.0)),
+        valid=fit(valid, False),
+        std=fit(jnp.where(valid, fine.std, 0.0)),
+        cell0=fit(jnp.where(valid, slots.cell0, -1), -1),
+        cell1=fit(jnp.where(valid, slots.cell1, -1), -1),
+        num_proposals=num,
+        truncated=num > valid.shape[0],
+        direction=coarse.direction,
+        scale=coarse.scale,
+        overlap_scores=jnp.stack([coarse.overlap0, coarse.overlap1]),
+        covisibility0=inter.cas0,
+        covisibility1=inter.cas1,
+    )
