@@ -16,6 +16,7 @@ import os
 import re
 from collections.abc import Mapping
 
+import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
@@ -113,7 +114,7 @@ def load_official_into(model: AdaMatcher, state_dict: Mapping[str, np.ndarray], 
     state = nnx.state(model)
     flat_vals = dict(new)
     for path, var in nnx.to_flat_state(state):
-        var.value = flat_vals[path]
+        var.set_value(jnp.asarray(flat_vals[path]))
     nnx.update(model, state)
     return model
 
@@ -124,7 +125,7 @@ def export_official(model: AdaMatcher) -> dict[str, np.ndarray]:
     for path, var in nnx.to_flat_state(nnx.state(model)):
         leaf = str(path[-1])
         key = torch_key(path)
-        out[key] = np.ascontiguousarray(_to_torch(leaf, np.asarray(var.value)))
+        out[key] = np.ascontiguousarray(_to_torch(leaf, np.asarray(var.get_value())))
         if leaf == "mean":
             out[key.replace("running_mean", "num_batches_tracked")] = np.array(0, np.int64)
     return out
@@ -165,7 +166,8 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
 
 def load_official(path: str | os.PathLike, cfg: AdaMatcherConfig | None = None) -> AdaMatcher:
     """Build a model from an official checkpoint or converted .npz."""
-    model = AdaMatcher(cfg or AdaMatcherConfig())
+    cfg = cfg or AdaMatcherConfig()
+    model = nnx.eval_shape(lambda: AdaMatcher(cfg))  # no random init: every value is overwritten
     return load_official_into(model, read_state_dict(path), source=os.fspath(path))
 
 

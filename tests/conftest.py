@@ -1,0 +1,41 @@
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("ADAMATCHER_SHARED", REPO.parent / "shared"))
+REFERENCE = SHARED / "reference"
+DATA = SHARED / "data"
+
+PAIRS = ["tiny_full_128x160", "padded_masked_320", "scannet_shift_480x640", "mixed_480x640_384x512"]
+
+
+def require(path: Path):
+    if not path.exists():
+        pytest.skip(f"{path} not present (shared fixtures live beside the repository)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def official_model():
+    from adamatcher_jax.convert import load_official
+
+    return load_official(require(REFERENCE / "weights.npz"))
+
+
+def load_pair(name):
+    z = np.load(require(REFERENCE / f"pair_{name}.npz"))
+    return {k: z[k] for k in z.files}
+
+
+def pair_inputs(z):
+    im0 = z["input.image0_rgb_u8"].astype(np.float32) / 255
+    im1 = z["input.image1_rgb_u8"].astype(np.float32) / 255
+    kw = {}
+    if "input.mask0" in z:
+        kw = dict(mask0=z["input.mask0"], mask1=z["input.mask1"], scale0=z["input.scale0"][0], scale1=z["input.scale1"][0])
+    return im0, im1, kw
