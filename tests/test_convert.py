@@ -1,0 +1,80 @@
+"""Checkpoint conversion: round trip, clear errors for missing / unexpected / mis-shaped keys."""
+
+import importlib.util
+
+import numpy as np
+import pytest
+from flax import nnx
+
+from adamatcher_jax import convert
+from adamatcher_jax.config import tiny
+from adamatcher_jax.nn.model import AdaMatcher
+
+from .conftest import REFERENCE, require
+
+
+def test_round_trip_official_weights(tmp_path):
+    sd = convert.read_state_dict(require(REFERENCE / "weights.npz"))
+    assert len(sd) == 250
+    model = convert.load_official(REFERENCE / "weights.npz")
+    exported = convert.export_official(model)
+    assert set(exported) == set(sd)
+    for k in sd:
+        np.testing.assert_array_equal(exported[k].astype(sd[k].dtype), sd[k]) if "num_batches" not in k else None
+    path = tmp_path / "again.npz"
+    convert.save_npz(model, path)
+    again = convert.load_official(path)
+    a = nnx.to_flat_state(nnx.state(model))
+    b = dict(nnx.to_flat_state(nnx.state(again)))
+    for p, v in a:
+        np.testing.assert_array_equal(np.asarray(v.get_value()), np.asarray(b[p].get_value()))
+    n_params = sum(int(np.prod(v.shape)) for p, v in a if isinstance(v, nnx.Param))
+    assert n_params == 10_910_450  # spec section 19
+
+
+def test_prefixes_are_stripped():
+    model = AdaMatcher(tiny(), rngs=nnx.Rngs(0))
+    sd = {"matcher." + k: v for k, v in convert.export_official(model).items()}
+    convert.load_official_into(AdaMatcher(tiny(), rngs=nnx.Rngs(1)), sd)
+
+
+def test_errors_list_the_keys():
+    model = AdaMatcher(tiny(), rngs=nnx.Rngs(0))
+    sd = convert.export_official(model)
+    del sd["fine_module.down_proj.weight"]
+    sd["backbone.extra.weight"] = np.zeros(3, np.float32)
+    sd["backbone.conv1.weight"] = np.zeros((8, 3, 7, 7), np.float32)
+    with pytest.raises(convert.CheckpointError) as e:
+        convert.load_official_into(AdaMatcher(tiny(), rngs=nnx.Rngs(1)), sd, source="my.npz")
+    msg = str(e.value)
+    assert "my.npz" in msg and "fine_module.down_proj.weight" in msg
+    assert "backbone.extra.weight" in msg and "backbone.conv1.weight: checkpoint (8, 3, 7, 7)" in msg
+
+
+def test_wrong_architecture_official_into_tiny():
+    with pytest.raises(convert.CheckpointError, match="wrong shapes"):
+        convert.load_official(require(REFERENCE / "weights.npz"), tiny())
+
+
+def test_file_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="weights file not found"):
+        convert.read_state_dict(tmp_path / "nope.npz")
+    with pytest.raises(IsADirectoryError):
+        convert.read_state_dict(tmp_path)
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(convert.CheckpointError, match="cannot read"):
+        convert.read_state_dict(bad)
+    with pytest.raises(convert.CheckpointError, match="unsupported weights format"):
+        convert.read_state_dict(_touch(tmp_path / "w.bin"))
+
+
+def _touch(p):
+    p.write_bytes(b"")
+    return p
+
+
+@pytest.mark.skipif(importlib.util.find_spec("torch") is not None, reason="torch is installed")
+def test_ckpt_without_torch_explains(tmp_path):
+    with pytest.raises(ImportError, match="needs PyTorch"):
+        convert.read_state_dict(_touch(tmp_path / "model.ckpt"))

@@ -1,0 +1,122 @@
+"""jit == eager, vmap == loop, no retracing, gradients finite and flowing through the expectation."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from adamatcher_jax.api import functional
+from adamatcher_jax.config import tiny
+from adamatcher_jax.nn.model import AdaMatcher
+
+from .conftest import load_pair, pair_inputs
+
+
+@pytest.fixture(scope="module")
+def tiny_model():
+    return AdaMatcher(tiny(max_matches=64, fine_chunk=16, fine_canvas_sizes=(5, 12, 25)), rngs=nnx.Rngs(3))
+
+
+@pytest.fixture(scope="module")
+def jitted(tiny_model):
+    apply, var = functional(tiny_model)
+    return apply, jax.jit(apply), var
+
+
+def _images(seed, h=64, w=96):
+    rng = np.random.default_rng(seed)
+    base = rng.uniform(0, 1, (h + 16, w + 16, 3)).astype(np.float32)
+    return base[:h, :w], base[8 : h + 8, 16 : w + 16]  # image 1 is a shifted crop
+
+
+def _assert_tree_close(a, b, atol=1e-5):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        x, y = np.asarray(x), np.asarray(y)
+        if x.dtype == bool or np.issubdtype(x.dtype, np.integer):
+            np.testing.assert_array_equal(x, y)
+        else:
+            np.testing.assert_allclose(x, y, atol=atol, rtol=1e-5)
+
+
+def test_jit_equals_eager(jitted):
+    apply, f, var = jitted
+    im0, im1 = _images(0)
+    eager = apply(var, im0, im1)
+    _assert_tree_close(eager, f(var, im0, im1))
+    assert eager.keypoints0.shape == (64, 2) and eager.valid.dtype == jnp.bool_
+
+
+def test_vmap_equals_loop(jitted):
+    apply, f, var = jitted
+    a0, a1 = _images(1)
+    b0, b1 = _images(2)
+    batched = jax.jit(jax.vmap(apply, in_axes=(None, 0, 0)))(var, np.stack([a0, b0]), np.stack([a1, b1]))
+    for i, single in enumerate((f(var, a0, a1), f(var, b0, b1))):
+        _assert_tree_close(jax.tree.map(lambda x: x[i], batched), single)
+
+
+def test_no_retrace_for_same_shapes(tiny_model):
+    apply, var = functional(tiny_model)
+    traces = []
+
+    def counted(v, a, b):
+        traces.append(1)
+        return apply(v, a, b)
+
+    f = jax.jit(counted)
+    for seed in range(3):
+        jax.block_until_ready(f(var, *_images(seed)))
+    assert len(traces) == 1
+    jax.block_until_ready(f(var, *_images(0, 96, 128)))
+    assert len(traces) == 2  # a new shape compiles once more
+
+
+def test_different_sizes(jitted):
+    _, f, var = jitted
+    im0, _ = _images(0, 64, 96)
+    _, im1 = _images(0, 96, 64)
+    out = f(var, im0, im1)
+    assert out.covisibility0.shape == (8, 12) and out.covisibility1.shape == (12, 8)
+    assert out.keypoints0.shape == (64, 2)
+
+
+def test_gradients_finite_tiny(tiny_model):
+    apply, (params, rest) = functional(tiny_model, differentiable=True)
+    im0, im1 = _images(4)
+
+    def loss(p, a):
+        out = apply((p, rest), a, im1)
+        cas = jnp.mean(out.covisibility0) + jnp.mean(out.covisibility1)
+        return cas + jnp.sum(jnp.where(out.valid, out.confidence, 0.0))
+
+    gp, gi = jax.jit(jax.grad(loss, argnums=(0, 1)))(params, jnp.asarray(im0))
+    leaves = jax.tree.leaves(gp)
+    assert all(np.isfinite(np.asarray(x)).all() for x in leaves)
+    assert any(np.abs(np.asarray(x)).max() > 0 for x in leaves)
+    assert np.isfinite(np.asarray(gi)).all() and np.abs(np.asarray(gi)).max() > 0
+
+
+@pytest.mark.slow
+def test_refined_keypoints_carry_gradients(official_model):
+    """With the fixture weights (pair d has 191 matches), the refined side of every valid match
+    has a finite, non-zero gradient with respect to the fine head and the input image."""
+    z = load_pair("tiny_full_128x160")
+    im0, im1, _ = pair_inputs(z)
+    apply, (params, rest) = functional(official_model, differentiable=True)
+    infer, _ = functional(official_model)
+
+    def refined(p, a):
+        out = apply((p, rest), a, im1)
+        kp = jnp.where(out.direction == 1, out.keypoints0, out.keypoints1)
+        return jnp.sum(jnp.where(out.valid[:, None], kp, 0.0)), out
+
+    (val, out), (gp, gi) = jax.jit(jax.value_and_grad(refined, argnums=(0, 1), has_aux=True))(params, jnp.asarray(im0))
+    ref = jax.jit(infer)((params, rest), im0, im1)
+    _assert_tree_close(out, ref, atol=1e-3)  # the differentiable path computes the same matches
+    assert int(out.valid.sum()) == 191
+    head = gp["fine_module"]["heatmap_conv_3"]["kernel"][...]
+    assert np.isfinite(np.asarray(head)).all() and np.abs(np.asarray(head)).max() > 0
+    assert np.isfinite(np.asarray(gi)).all() and np.abs(np.asarray(gi)).max() > 0
+    for x in jax.tree.leaves(gp):
+        assert np.isfinite(np.asarray(x)).all()
