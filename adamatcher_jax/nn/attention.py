@@ -30,7 +30,7 @@ def linear_attention(q, k, v, q_mask=None, kv_mask=None, eps: float = 1e-6):
     v = v / s
     kv = jnp.einsum("...shd,...shv->...hdv", kf, v)
     z = 1.0 / (jnp.einsum("...lhd,...hd->...lh", qf, jnp.sum(kf, axis=-3)) + eps)
-    out = jnp.einsum("...lhd,...hdv,...lh->...lhv", qf, kv, z) * s
+    out = jnp.einsum("...lhd,...hdv->...lhv", qf, kv) * z[..., None] * s
     return out
 
 

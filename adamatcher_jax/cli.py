@@ -1,0 +1,175 @@
+"""Command line: `adamatcher-jax match`, `match-pairs`, `convert`."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+NO_WEIGHTS = (
+    "no default model is bundled yet: pass --weights PATH, an official AdaMatcher checkpoint (.ckpt/.pth, "
+    "needs torch) or a converted .npz (e.g. ../shared/reference/weights.npz, the parity fixture weights)"
+)
+
+
+def _resize(v: str):
+    if v.lower() == "none":
+        return None
+    try:
+        n = int(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--resize takes a longest side in pixels or 'none', got {v!r}") from None
+    if n < 32:
+        raise argparse.ArgumentTypeError("--resize must be at least 32")
+    return n
+
+
+def _check_writable(path: str | None, what: str):
+    if path is None:
+        return
+    parent = Path(path).resolve().parent
+    if not parent.is_dir():
+        raise OSError(f"cannot write {what} {path}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise OSError(f"cannot write {what} {path}: directory {parent} is not writable")
+    if Path(path).is_dir():
+        raise OSError(f"cannot write {what} {path}: it is a directory")
+
+
+def _matcher(args):
+    from dataclasses import replace
+
+    from .config import AdaMatcherConfig
+    from .matcher import Matcher
+
+    if not args.weights:
+        raise SystemExit(f"error: {NO_WEIGHTS}")
+    cfg = AdaMatcherConfig()
+    if args.max_matches:
+        cfg = replace(cfg, max_matches=args.max_matches)
+    return Matcher.from_weights(args.weights, cfg)
+
+
+def _write(result, rgb0, rgb1, output, viz):
+    from .viz import draw_matches, save_rgb
+
+    if output:
+        result.save(output)
+    if viz:
+        pic = draw_matches(rgb0, rgb1, result.keypoints0, result.keypoints1, result.confidence,
+                           covis0=result.covisibility0, covis1=result.covisibility1,
+                           scale0=result.scale0, scale1=result.scale1,
+                           title=f"{len(result)} matches, scale {result.scale:.2f}")
+        save_rgb(viz, pic)
+
+
+def cmd_match(args) -> int:
+    from . import io
+
+    _check_writable(args.output, "matches")
+    _check_writable(args.viz, "picture")
+    rgb0, rgb1 = io.read_image(args.image0), io.read_image(args.image1)
+    matcher = _matcher(args)
+    result = matcher.match(rgb0, rgb1, resize=args.resize)
+    _write(result, rgb0, rgb1, args.output, args.viz)
+    trunc = " (truncated to --max-matches)" if result.truncated else ""
+    print(f"{len(result)} matches{trunc}, direction {result.direction}, scale {result.scale:.3f}, "
+          f"{result.seconds:.2f} s (includes compilation on the first call)"
+          + (f" -> {args.output}" if args.output else "") + (f", {args.viz}" if args.viz else ""))
+    return 0
+
+
+def cmd_match_pairs(args) -> int:
+    from . import io
+
+    pairs_file = Path(args.pairs)
+    if not pairs_file.is_file():
+        raise FileNotFoundError(f"pairs file not found: {pairs_file}")
+    lines = [ln.split() for ln in pairs_file.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    bad = [i + 1 for i, ln in enumerate(lines) if len(ln) < 2]
+    if bad:
+        raise ValueError(f"{pairs_file}: lines {bad[:10]} do not hold two image paths")
+    out_dir = Path(args.output_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    matcher = _matcher(args)
+    base = pairs_file.parent
+    done = skipped = 0
+    failed = []
+    for n, (a, b, *_) in enumerate(lines, 1):
+        pa, pb = (Path(p) if os.path.isabs(p) else base / p for p in (a, b))
+        stem = f"{pa.stem}_{pb.stem}"
+        out = out_dir / f"{stem}.npz"
+        if out.exists() and not args.overwrite:
+            skipped += 1
+            continue
+        try:
+            rgb0, rgb1 = io.read_image(pa), io.read_image(pb)
+            r = matcher.match(rgb0, rgb1, resize=args.resize)
+            _write(r, rgb0, rgb1, out, out_dir / f"{stem}.png" if args.viz else None)
+            done += 1
+            msg = f"{len(r)} matches, {r.seconds:.1f} s"
+        except Exception as e:  # noqa: BLE001 - report the pair and go on
+            failed.append((n, f"{a} {b}", f"{type(e).__name__}: {e}"))
+            msg = "FAILED"
+        print(f"[{n}/{len(lines)}] {a} {b}: {msg}", file=sys.stderr, flush=True)
+    print(f"{done} matched, {skipped} skipped (output exists), {len(failed)} failed")
+    for n, pair, err in failed:
+        print(f"  line {n} ({pair}): {err}")
+    return 1 if failed else 0
+
+
+def cmd_convert(args) -> int:
+    from .convert import load_official, save_npz
+
+    _check_writable(args.output, "weights")
+    model = load_official(args.checkpoint)
+    save_npz(model, args.output)
+    print(f"converted {args.checkpoint} -> {args.output}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="adamatcher-jax", description="AdaMatcher feature matching in JAX")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    def common(p):
+        p.add_argument("--weights", help="official checkpoint (.ckpt/.pth) or converted .npz")
+        p.add_argument("--resize", type=_resize, default=832,
+                       help="longest side (floored to /32, padded to a square; default 832) or 'none' (pad only)")
+        p.add_argument("--max-matches", type=int, default=None, help="match slots (default 4096)")
+
+    m = sub.add_parser("match", help="match two images")
+    m.add_argument("image0")
+    m.add_argument("image1")
+    common(m)
+    m.add_argument("--output", default="matches.npz", help="matches file (.npz); default matches.npz")
+    m.add_argument("--viz", default=None, help="write a picture of the matches (.png/.jpg)")
+    m.set_defaults(func=cmd_match)
+
+    mp = sub.add_parser("match-pairs", help="match every pair of a text file (two paths per line)")
+    mp.add_argument("pairs")
+    mp.add_argument("--output-dir", required=True)
+    common(mp)
+    mp.add_argument("--viz", action="store_true", help="also write a picture per pair")
+    mp.add_argument("--overwrite", action="store_true", help="recompute pairs whose output exists")
+    mp.set_defaults(func=cmd_match_pairs)
+
+    c = sub.add_parser("convert", help="convert an official checkpoint to .npz (needs torch for .ckpt)")
+    c.add_argument("checkpoint")
+    c.add_argument("output")
+    c.set_defaults(func=cmd_convert)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (FileNotFoundError, IsADirectoryError, ValueError, OSError, ImportError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

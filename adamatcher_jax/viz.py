@@ -1,0 +1,52 @@
+"""Pictures of matches: both images side by side, lines coloured by confidence, co-visible areas
+shaded (the predicted non-co-visible 1/8 cells are darkened)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def draw_matches(
+    image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray, confidence: np.ndarray,
+    *, covis0=None, covis1=None, scale0=(1.0, 1.0), scale1=(1.0, 1.0), max_lines: int = 3000,
+    title: str | None = None,
+) -> np.ndarray:
+    """Return an RGB uint8 picture. kpts in original pixels; covis maps at 1/8 of the model input,
+    with scale (sx, sy) mapping model-input pixels to original pixels."""
+    ims = []
+    for im, cov, sc in ((image0, covis0, scale0), (image1, covis1, scale1)):
+        im = im.astype(np.float32)
+        if cov is not None:
+            h, w = im.shape[:2]
+            # pixel (x, y) of the original image lies in model-input cell (x / sx / 8, y / sy / 8)
+            ys = np.clip((np.arange(h) / sc[1] / 8).astype(int), 0, cov.shape[0] - 1)
+            xs = np.clip((np.arange(w) / sc[0] / 8).astype(int), 0, cov.shape[1] - 1)
+            on = cov[ys][:, xs] > 0.2
+            im = np.where(on[..., None], im, im * 0.35)
+        ims.append(im)
+    h = max(ims[0].shape[0], ims[1].shape[0])
+    gap = 8
+    w0 = ims[0].shape[1]
+    canvas = np.full((h, w0 + gap + ims[1].shape[1], 3), 255, np.float32)
+    canvas[: ims[0].shape[0], :w0] = ims[0]
+    canvas[: ims[1].shape[0], w0 + gap :] = ims[1]
+    canvas = canvas.clip(0, 255).astype(np.uint8)
+    n = len(confidence)
+    order = np.argsort(confidence)[-max_lines:] if n > max_lines else np.argsort(confidence)
+    lo, hi = (float(confidence.min()), float(confidence.max())) if n else (0.0, 1.0)
+    for i in order:
+        t = 0.0 if hi <= lo else (confidence[i] - lo) / (hi - lo)
+        colour = cv2.applyColorMap(np.uint8([[int(255 * t)]]), cv2.COLORMAP_TURBO)[0, 0][::-1]
+        p0 = (int(round(kpts0[i, 0])), int(round(kpts0[i, 1])))
+        p1 = (int(round(kpts1[i, 0])) + w0 + gap, int(round(kpts1[i, 1])))
+        cv2.line(canvas, p0, p1, tuple(int(c) for c in colour), 1, cv2.LINE_AA)
+    text = title or f"{n} matches"
+    cv2.putText(canvas, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(canvas, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 1, cv2.LINE_AA)
+    return canvas
+
+
+def save_rgb(path, rgb: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"cannot write picture: {path}")

@@ -1,0 +1,119 @@
+"""End to end: the CLI and the Python API on real images, and the errors users hit."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from adamatcher_jax import Matcher, cli, match_images
+
+from .conftest import DATA, REFERENCE, REPO, load_pair, require
+
+ASSETS = REPO / "adamatcher_jax" / "assets"
+
+
+@pytest.fixture(scope="module")
+def weights():
+    return str(require(REFERENCE / "weights.npz"))
+
+
+@pytest.mark.slow
+def test_cli_match_writes_files(tmp_path, weights):
+    out, viz = tmp_path / "m.npz", tmp_path / "m.png"
+    rc = cli.main(["match", str(ASSETS / "st_pauls_0.jpg"), str(ASSETS / "st_pauls_1.jpg"), "--weights", weights,
+                   "--resize", "none", "--output", str(out), "--viz", str(viz)])
+    assert rc == 0 and out.exists() and viz.exists() and viz.stat().st_size > 10_000
+    z = np.load(out)
+    assert z["keypoints0"].dtype == np.float32 and z["keypoints0"].shape[1] == 2
+    n = len(z["confidence"])
+    assert n > 200 and (z["confidence"] > 0.5).all()
+    for k, hw in (("keypoints0", (448, 640)), ("keypoints1", (448, 640))):
+        assert (z[k] >= 0).all() and (z[k][:, 0] < hw[1]).all() and (z[k][:, 1] < hw[0]).all()
+    # the crop is shifted by (24, 16): most matches agree with it to a few pixels
+    d = z["keypoints0"] - z["keypoints1"] - np.array([24, 16], np.float32)
+    assert np.median(np.linalg.norm(d, axis=1)) < 4
+    assert z["covisibility0"].shape == (80, 80)
+
+
+@pytest.mark.slow
+def test_cli_equals_library_on_fixture_pair(tmp_path, weights):
+    """The CLI path (files, padding protocol) gives the library's result on fixture pair (d)."""
+    import cv2
+
+    z = load_pair("tiny_full_128x160")
+    p0, p1 = tmp_path / "a.png", tmp_path / "b.png"
+    cv2.imwrite(str(p0), cv2.cvtColor(z["input.image0_rgb_u8"], cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(p1), cv2.cvtColor(z["input.image1_rgb_u8"], cv2.COLOR_RGB2BGR))
+    out = tmp_path / "m.npz"
+    assert cli.main(["match", str(p0), str(p1), "--weights", weights, "--resize", "none", "--output", str(out)]) == 0
+    lib = match_images(z["input.image0_rgb_u8"], z["input.image1_rgb_u8"], weights=weights, resize=None)
+    got = np.load(out)
+    np.testing.assert_array_equal(got["keypoints0"], lib.keypoints0)
+    np.testing.assert_array_equal(got["keypoints1"], lib.keypoints1)
+    # and the padded-square protocol reproduces the official match set of the unpadded pair
+    official = {tuple(k) for k in z["out.mkpts0_f"].astype(np.float32).round(2)}
+    ours = {tuple(k) for k in lib.keypoints0.round(2)}
+    assert len(official & ours) >= len(official) - int(z["out.match_in_ambiguous_row"].sum())
+
+
+def test_errors_are_one_line(tmp_path, weights, capsys):
+    img = str(ASSETS / "st_pauls_0.jpg")
+    empty = tmp_path / "empty.jpg"
+    empty.write_bytes(b"")
+    junk = tmp_path / "junk.png"
+    junk.write_bytes(b"definitely not an image")
+    cases = [
+        (["match", str(tmp_path / "nope.jpg"), img, "--weights", weights], "image not found"),
+        (["match", str(empty), img, "--weights", weights], "image file is empty"),
+        (["match", str(junk), img, "--weights", weights], "cannot read image"),
+        (["match", str(tmp_path), img, "--weights", weights], "directory"),
+        (["match", img, img, "--weights", weights, "--output", str(tmp_path / "no" / "dir" / "m.npz")], "does not exist"),
+        (["match", img, img, "--weights", str(tmp_path / "w.npz")], "weights file not found"),
+    ]
+    for argv, msg in cases:
+        assert cli.main(argv) == 2
+        err = capsys.readouterr().err
+        assert msg in err and "Traceback" not in err, (argv, err)
+
+
+def test_wrong_architecture_weights_list_keys(tmp_path, capsys):
+    from flax import nnx
+
+    from adamatcher_jax.config import tiny
+    from adamatcher_jax.convert import save_npz
+    from adamatcher_jax.nn.model import AdaMatcher
+
+    w = tmp_path / "tiny.npz"
+    save_npz(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), w)
+    img = str(ASSETS / "st_pauls_0.jpg")
+    assert cli.main(["match", img, img, "--weights", str(w)]) == 2
+    err = capsys.readouterr().err
+    assert "wrong shapes" in err and "backbone.conv1.weight" in err
+
+
+def test_no_weights_explains():
+    p = subprocess.run([sys.executable, "-m", "adamatcher_jax.cli", "match", "a.jpg", "b.jpg"],
+                       capture_output=True, text=True, cwd=REPO)
+    assert p.returncode != 0 and "--weights" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_match_pairs_skips_and_reports_failures(tmp_path, weights):
+    require(DATA)
+    pairs = tmp_path / "pairs.txt"
+    a, b = ASSETS / "st_pauls_0.jpg", ASSETS / "st_pauls_1.jpg"
+    pairs.write_text(f"{a} {b}\n{a} {tmp_path / 'missing.jpg'}\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / f"{a.stem}_{b.stem}.npz").write_bytes(b"existing")  # skipped unless --overwrite
+    rc = cli.main(["match-pairs", str(pairs), "--output-dir", str(out), "--weights", weights, "--resize", "64"])
+    assert rc == 1  # one pair failed, the other was skipped, nothing crashed
+    assert (out / f"{a.stem}_{b.stem}.npz").read_bytes() == b"existing"
+
+
+def test_matcher_array_input_errors(weights):
+    m = Matcher.from_weights(weights)
+    with pytest.raises(ValueError, match="NaN"):
+        m.match(np.full((64, 64, 3), np.nan, np.float32), np.zeros((64, 64, 3), np.float32))
+    with pytest.raises(ValueError, match="RGB array"):
+        m.match(np.zeros((64, 64, 4), np.uint8), np.zeros((64, 64, 3), np.uint8))
