@@ -67,11 +67,13 @@ def _write(result, rgb0, rgb1, output, viz):
 def cmd_match(args) -> int:
     from . import io
 
+    if not args.weights:
+        raise SystemExit(f"error: {NO_WEIGHTS}")
     _check_writable(args.output, "matches")
     _check_writable(args.viz, "picture")
     rgb0, rgb1 = io.read_image(args.image0), io.read_image(args.image1)
     matcher = _matcher(args)
-    result = matcher.match(rgb0, rgb1, resize=args.resize)
+    result = matcher.match(rgb0, rgb1, resize=args.resize, square=args.square)
     _write(result, rgb0, rgb1, args.output, args.viz)
     trunc = " (truncated to --max-matches)" if result.truncated else ""
     print(f"{len(result)} matches{trunc}, direction {result.direction}, scale {result.scale:.3f}, "
@@ -105,7 +107,7 @@ def cmd_match_pairs(args) -> int:
             continue
         try:
             rgb0, rgb1 = io.read_image(pa), io.read_image(pb)
-            r = matcher.match(rgb0, rgb1, resize=args.resize)
+            r = matcher.match(rgb0, rgb1, resize=args.resize, square=args.square)
             _write(r, rgb0, rgb1, out, out_dir / f"{stem}.png" if args.viz else None)
             done += 1
             msg = f"{len(r)} matches, {r.seconds:.1f} s"
@@ -138,6 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--resize", type=_resize, default=832,
                        help="longest side (floored to /32, padded to a square; default 832) or 'none' (pad only)")
         p.add_argument("--max-matches", type=int, default=None, help="match slots (default 4096)")
+        p.add_argument("--no-square", dest="square", action="store_false",
+                       help="pad each side to a multiple of 32 only, not to a square (ScanNet protocol)")
 
     m = sub.add_parser("match", help="match two images")
     m.add_argument("image0")
