@@ -17,7 +17,19 @@ from .nn.model import AdaMatcher
 from .types import Intermediates, Matches
 
 __all__ = [
-    "AdaMatcher", "AdaMatcherConfig", "CheckpointError", "Intermediates", "Matcher", "MatchResult", "Matches",
-    "export_official", "functional", "load_official", "match_images", "outdoor", "read_state_dict", "tiny",
+    "AdaMatcher",
+    "AdaMatcherConfig",
+    "CheckpointError",
+    "Intermediates",
+    "Matcher",
+    "MatchResult",
+    "Matches",
+    "export_official",
+    "functional",
+    "load_official",
+    "match_images",
+    "outdoor",
+    "read_state_dict",
+    "tiny",
 ]
 __version__ = "0.1.0"

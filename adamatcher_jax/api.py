@@ -22,8 +22,14 @@ def functional(model: AdaMatcher, *, differentiable: bool = False, return_interm
         p, r = variables
         m = nnx.merge(graphdef, p, r)
         return m(
-            image0, image1, mask0, mask1, scale0, scale1,
-            differentiable=differentiable, return_intermediates=return_intermediates,
+            image0,
+            image1,
+            mask0,
+            mask1,
+            scale0,
+            scale1,
+            differentiable=differentiable,
+            return_intermediates=return_intermediates,
         )
 
     return apply, (params, rest)

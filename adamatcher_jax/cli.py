@@ -57,10 +57,18 @@ def _write(result, rgb0, rgb1, output, viz):
     if output:
         result.save(output)
     if viz:
-        pic = draw_matches(rgb0, rgb1, result.keypoints0, result.keypoints1, result.confidence,
-                           covis0=result.covisibility0, covis1=result.covisibility1,
-                           scale0=result.scale0, scale1=result.scale1,
-                           title=f"{len(result)} matches, scale {result.scale:.2f}")
+        pic = draw_matches(
+            rgb0,
+            rgb1,
+            result.keypoints0,
+            result.keypoints1,
+            result.confidence,
+            covis0=result.covisibility0,
+            covis1=result.covisibility1,
+            scale0=result.scale0,
+            scale1=result.scale1,
+            title=f"{len(result)} matches, scale {result.scale:.2f}",
+        )
         save_rgb(viz, pic)
 
 
@@ -76,9 +84,12 @@ def cmd_match(args) -> int:
     result = matcher.match(rgb0, rgb1, resize=args.resize, square=args.square)
     _write(result, rgb0, rgb1, args.output, args.viz)
     trunc = " (truncated to --max-matches)" if result.truncated else ""
-    print(f"{len(result)} matches{trunc}, direction {result.direction}, scale {result.scale:.3f}, "
-          f"{result.seconds:.2f} s (includes compilation on the first call)"
-          + (f" -> {args.output}" if args.output else "") + (f", {args.viz}" if args.viz else ""))
+    print(
+        f"{len(result)} matches{trunc}, direction {result.direction}, scale {result.scale:.3f}, "
+        f"{result.seconds:.2f} s (includes compilation on the first call)"
+        + (f" -> {args.output}" if args.output else "")
+        + (f", {args.viz}" if args.viz else "")
+    )
     return 0
 
 
@@ -137,11 +148,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     def common(p):
         p.add_argument("--weights", help="official checkpoint (.ckpt/.pth) or converted .npz")
-        p.add_argument("--resize", type=_resize, default=832,
-                       help="longest side (floored to /32, padded to a square; default 832) or 'none' (pad only)")
+        p.add_argument(
+            "--resize",
+            type=_resize,
+            default=832,
+            help="longest side (floored to /32, padded to a square; default 832) or 'none' (pad only)",
+        )
         p.add_argument("--max-matches", type=int, default=None, help="match slots (default 4096)")
-        p.add_argument("--no-square", dest="square", action="store_false",
-                       help="pad each side to a multiple of 32 only, not to a square (ScanNet protocol)")
+        p.add_argument(
+            "--no-square",
+            dest="square",
+            action="store_false",
+            help="pad each side to a multiple of 32 only, not to a square (ScanNet protocol)",
+        )
 
     m = sub.add_parser("match", help="match two images")
     m.add_argument("image0")

@@ -57,9 +57,7 @@ class AdaMatcherConfig:
         if not sizes or sizes[0] != 5 or list(sizes) != sorted(set(sizes)):
             raise ValueError(f"fine_canvas_sizes must be increasing and start at 5, got {sizes}")
         if sizes[-1] < int(5 * self.max_scale):
-            raise ValueError(
-                f"fine_canvas_sizes must reach floor(5*max_scale) = {int(5 * self.max_scale)}, got {sizes}"
-            )
+            raise ValueError(f"fine_canvas_sizes must reach floor(5*max_scale) = {int(5 * self.max_scale)}, got {sizes}")
         if self.max_matches < 1 or self.fine_chunk < 1:
             raise ValueError("max_matches and fine_chunk must be positive")
 
@@ -104,5 +102,3 @@ def tiny(**overrides) -> AdaMatcherConfig:
 
 
 PRESETS = {"outdoor": outdoor, "tiny": tiny}
-
-

@@ -75,7 +75,7 @@ def strip_prefixes(sd: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     for k, v in sd.items():
         for p in ("matcher.", "module.", "model."):
             if k.startswith(p):
-                k = k[len(p):]
+                k = k[len(p) :]
                 break
         out[k] = v
     return out

@@ -83,19 +83,28 @@ class Matcher:
         seconds = time.perf_counter() - t
         v = np.asarray(out.valid)
         return MatchResult(
-            keypoints0=np.asarray(out.keypoints0)[v], keypoints1=np.asarray(out.keypoints1)[v],
-            confidence=np.asarray(out.confidence)[v], std=np.asarray(out.std)[v],
-            covisibility0=np.asarray(out.covisibility0), covisibility1=np.asarray(out.covisibility1),
-            scale0=p0.scale, scale1=p1.scale, direction=int(out.direction), scale=float(out.scale),
-            num_proposals=int(out.num_proposals), truncated=bool(out.truncated), seconds=seconds,
+            keypoints0=np.asarray(out.keypoints0)[v],
+            keypoints1=np.asarray(out.keypoints1)[v],
+            confidence=np.asarray(out.confidence)[v],
+            std=np.asarray(out.std)[v],
+            covisibility0=np.asarray(out.covisibility0),
+            covisibility1=np.asarray(out.covisibility1),
+            scale0=p0.scale,
+            scale1=p1.scale,
+            direction=int(out.direction),
+            scale=float(out.scale),
+            num_proposals=int(out.num_proposals),
+            truncated=bool(out.truncated),
+            seconds=seconds,
         )
 
 
 _DEFAULT: dict[str, Matcher] = {}
 
 
-def match_images(image0, image1, *, weights: str | os.PathLike | None = None, model: AdaMatcher | None = None,
-                 resize: int | None = 832) -> MatchResult:
+def match_images(
+    image0, image1, *, weights: str | os.PathLike | None = None, model: AdaMatcher | None = None, resize: int | None = 832
+) -> MatchResult:
     """Match two images (paths or arrays). Pass `model` or `weights` (an official checkpoint or a
     converted .npz); the compiled function is cached per weights file."""
     if model is not None:

@@ -8,8 +8,17 @@ import numpy as np
 
 
 def draw_matches(
-    image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray, confidence: np.ndarray,
-    *, covis0=None, covis1=None, scale0=(1.0, 1.0), scale1=(1.0, 1.0), max_lines: int = 3000,
+    image0: np.ndarray,
+    image1: np.ndarray,
+    kpts0: np.ndarray,
+    kpts1: np.ndarray,
+    confidence: np.ndarray,
+    *,
+    covis0=None,
+    covis1=None,
+    scale0=(1.0, 1.0),
+    scale1=(1.0, 1.0),
+    max_lines: int = 250,
     title: str | None = None,
 ) -> np.ndarray:
     """Return an RGB uint8 picture. kpts in original pixels; covis maps at 1/8 of the model input,
@@ -33,15 +42,20 @@ def draw_matches(
     canvas[: ims[1].shape[0], w0 + gap :] = ims[1]
     canvas = canvas.clip(0, 255).astype(np.uint8)
     n = len(confidence)
-    order = np.argsort(confidence)[-max_lines:] if n > max_lines else np.argsort(confidence)
     lo, hi = (float(confidence.min()), float(confidence.max())) if n else (0.0, 1.0)
-    for i in order:
-        t = 0.0 if hi <= lo else (confidence[i] - lo) / (hi - lo)
-        colour = cv2.applyColorMap(np.uint8([[int(255 * t)]]), cv2.COLORMAP_TURBO)[0, 0][::-1]
+    t = np.zeros(n) if hi <= lo else (confidence - lo) / (hi - lo)
+    colours = cv2.applyColorMap(np.uint8(255 * t)[:, None], cv2.COLORMAP_TURBO)[:, 0, ::-1] if n else []
+    # every match as a dot in both images; lines for an even subsample (readable with thousands)
+    for i in range(n):
+        c = tuple(int(v) for v in colours[i])
+        cv2.circle(canvas, (int(round(kpts0[i, 0])), int(round(kpts0[i, 1]))), 1, c, -1)
+        cv2.circle(canvas, (int(round(kpts1[i, 0])) + w0 + gap, int(round(kpts1[i, 1]))), 1, c, -1)
+    lines = np.linspace(0, n - 1, min(n, max_lines)).astype(int) if n else []
+    for i in lines:
         p0 = (int(round(kpts0[i, 0])), int(round(kpts0[i, 1])))
         p1 = (int(round(kpts1[i, 0])) + w0 + gap, int(round(kpts1[i, 1])))
-        cv2.line(canvas, p0, p1, tuple(int(c) for c in colour), 1, cv2.LINE_AA)
-    text = title or f"{n} matches"
+        cv2.line(canvas, p0, p1, tuple(int(v) for v in colours[i]), 1, cv2.LINE_AA)
+    text = (title or f"{n} matches") + (f" ({len(lines)} lines drawn)" if n > max_lines else "")
     cv2.putText(canvas, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (0, 0, 0), 3, cv2.LINE_AA)
     cv2.putText(canvas, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 1, cv2.LINE_AA)
     return canvas

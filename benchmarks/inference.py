@@ -118,25 +118,35 @@ def main(argv=None):
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
     results = []
     for case in a.cases.split(","):
-        p = subprocess.run([*cmd_prefix, sys.executable, __file__, "--_child", case, "--repeats", str(a.repeats)],
-                           env=env, capture_output=True, text=True)
+        p = subprocess.run(
+            [*cmd_prefix, sys.executable, __file__, "--_child", case, "--repeats", str(a.repeats)], env=env, capture_output=True, text=True
+        )
         if p.returncode:
             print(p.stderr[-3000:], file=sys.stderr)
             raise SystemExit(f"case {case} failed")
         results.append(json.loads(p.stdout.strip().splitlines()[-1]))
         r = results[-1]
-        print(f"{r['case']:>8} {r['hw0'][0]}x{r['hw0'][1]}  matches {r['n_matches']:5d}  scale {r['scale']:.3f}  "
-              f"{r['ms_median']:8.0f} ms/pair  compile {r['compile_s']:5.1f} s  peak {r['peak_rss_mb']:6.0f} MB", flush=True)
+        print(
+            f"{r['case']:>8} {r['hw0'][0]}x{r['hw0'][1]}  matches {r['n_matches']:5d}  scale {r['scale']:.3f}  "
+            f"{r['ms_median']:8.0f} ms/pair  compile {r['compile_s']:5.1f} s  peak {r['peak_rss_mb']:6.0f} MB",
+            flush=True,
+        )
     import jax
 
     from adamatcher_jax.config import AdaMatcherConfig
 
     device = jax.devices()[0].platform
     meta = {
-        "benchmark": "inference", "threads": a.threads, "repeats": a.repeats, "warmup": 1,
-        "precision": "float32 (highest)", "weights": "shared/reference/weights.npz (fixture weights)",
-        "config": AdaMatcherConfig().to_dict(), "machine": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(), "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "benchmark": "inference",
+        "threads": a.threads,
+        "repeats": a.repeats,
+        "warmup": 1,
+        "precision": "float32 (highest)",
+        "weights": "shared/reference/weights.npz (fixture weights)",
+        "config": AdaMatcherConfig().to_dict(),
+        "machine": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         "official_reference_ms": {"480x640": 5202, "640pad": 7965, "832pad": 20450},
     }
     out = Path(a.output or REPO / "benchmarks" / "results" / f"inference_{device}.json")

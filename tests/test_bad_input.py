@@ -43,9 +43,11 @@ def test_mask_and_scale_errors(model):
 @pytest.mark.parametrize("kind", ["nan", "constant", "zeros"])
 def test_degenerate_images_give_valid_empty_or_finite(model, kind):
     apply, var = functional(model)
-    im = {"nan": np.full((64, 96, 3), np.nan, np.float32),
-          "constant": np.full((64, 96, 3), 0.5, np.float32),
-          "zeros": np.zeros((64, 96, 3), np.float32)}[kind]
+    im = {
+        "nan": np.full((64, 96, 3), np.nan, np.float32),
+        "constant": np.full((64, 96, 3), 0.5, np.float32),
+        "zeros": np.zeros((64, 96, 3), np.float32),
+    }[kind]
     out = jax.jit(apply)(var, im, im)
     v = np.asarray(out.valid)
     for x in (out.keypoints0, out.keypoints1, out.confidence, out.std):

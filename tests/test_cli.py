@@ -21,8 +21,21 @@ def weights():
 @pytest.mark.slow
 def test_cli_match_writes_files(tmp_path, weights):
     out, viz = tmp_path / "m.npz", tmp_path / "m.png"
-    rc = cli.main(["match", str(ASSETS / "st_pauls_0.jpg"), str(ASSETS / "st_pauls_1.jpg"), "--weights", weights,
-                   "--resize", "none", "--output", str(out), "--viz", str(viz)])
+    rc = cli.main(
+        [
+            "match",
+            str(ASSETS / "st_pauls_0.jpg"),
+            str(ASSETS / "st_pauls_1.jpg"),
+            "--weights",
+            weights,
+            "--resize",
+            "none",
+            "--output",
+            str(out),
+            "--viz",
+            str(viz),
+        ]
+    )
     assert rc == 0 and out.exists() and viz.exists() and viz.stat().st_size > 10_000
     z = np.load(out)
     assert z["keypoints0"].dtype == np.float32 and z["keypoints0"].shape[1] == 2
@@ -55,8 +68,7 @@ def test_cli_equals_library_on_fixture_pair(tmp_path, weights):
     np.testing.assert_array_equal(got["keypoints1"], lib.keypoints1)
     # without square padding the CLI reproduces the official matches of the (unpadded) fixture pair
     out2 = tmp_path / "m2.npz"
-    assert cli.main(["match", str(p0), str(p1), "--weights", weights, "--resize", "none", "--no-square",
-                     "--output", str(out2)]) == 0
+    assert cli.main(["match", str(p0), str(p1), "--weights", weights, "--resize", "none", "--no-square", "--output", str(out2)]) == 0
     got = np.load(out2)
     firm = ~z["out.match_in_ambiguous_row"]
     official = {tuple(k) for k in np.concatenate([z["out.mkpts0_f"], z["out.mkpts1_f"]], 1)[firm].astype(np.float32).round(2)}
@@ -100,8 +112,7 @@ def test_wrong_architecture_weights_list_keys(tmp_path, capsys):
 
 
 def test_no_weights_explains():
-    p = subprocess.run([sys.executable, "-m", "adamatcher_jax.cli", "match", "a.jpg", "b.jpg"],
-                       capture_output=True, text=True, cwd=REPO)
+    p = subprocess.run([sys.executable, "-m", "adamatcher_jax.cli", "match", "a.jpg", "b.jpg"], capture_output=True, text=True, cwd=REPO)
     assert p.returncode != 0 and "--weights" in p.stderr and "Traceback" not in p.stderr
 
 

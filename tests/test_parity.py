@@ -96,8 +96,10 @@ def test_covisibility_and_probabilities(run):
         assert rel_err(sim[rows], z["coarse.sim_matrix@rows_simcrop0"]) < FEAT_RTOL * 10
         assert rel_err(sim[:, cols], z["coarse.sim_matrix@cols_simcrop1"]) < FEAT_RTOL * 10
         for key, ours in (
-            ("coarse.mask1_scores", C.scores.p1), ("coarse.mask0_scores", C.scores.p0),
-            ("coarse.instance_masks_d", C.patch_prob1), ("coarse.query_masks_d", C.patch_prob0),
+            ("coarse.mask1_scores", C.scores.p1),
+            ("coarse.mask0_scores", C.scores.p0),
+            ("coarse.instance_masks_d", C.patch_prob1),
+            ("coarse.query_masks_d", C.patch_prob0),
         ):
             ours = np.asarray(ours)
             np.testing.assert_allclose(ours.max(0), z[key + "@max_dim0"], atol=PROB_ATOL, err_msg=key)
@@ -172,10 +174,14 @@ def test_fine_stage_teacher_forced(official_model, prefix):
     n = int(nw)
     nf = int(z["meta.NF_forced" if prefix else "meta.NF"])
     for key, ours in (
-        ("fine.win_query_raw", fi.win_query), ("fine.win_other_raw", fi.win_other),
-        ("fine.win_query_merged", fi.merged_query), ("fine.win_other_merged", fi.merged_other),
-        ("fine.attn_self_out_query", fi.self_query), ("fine.attn_self_out_other", fi.self_other),
-        ("fine.win_query_att", fi.att_query), ("fine.win_other_att", fi.att_other),
+        ("fine.win_query_raw", fi.win_query),
+        ("fine.win_other_raw", fi.win_other),
+        ("fine.win_query_merged", fi.merged_query),
+        ("fine.win_other_merged", fi.merged_other),
+        ("fine.attn_self_out_query", fi.self_query),
+        ("fine.attn_self_out_other", fi.self_other),
+        ("fine.win_query_att", fi.att_query),
+        ("fine.win_other_att", fi.att_other),
     ):
         ours = np.asarray(ours)
         assert rel_err(ours[:nf], z[prefix + key + "@first"]) < FEAT_RTOL, key

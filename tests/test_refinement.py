@@ -14,8 +14,13 @@ def test_window_size_matches_float64_floor():
     s = rng.uniform(1.0, 5.0, 20000).astype(np.float32)
     # values right around the integer boundaries k/5, where a float32 product would round up
     edges = np.array([k / 5 for k in range(5, 26)], np.float64)
-    near = np.concatenate([np.nextafter(edges.astype(np.float32), np.float32(0)), edges.astype(np.float32),
-                           np.nextafter(edges.astype(np.float32), np.float32(10))])
+    near = np.concatenate(
+        [
+            np.nextafter(edges.astype(np.float32), np.float32(0)),
+            edges.astype(np.float32),
+            np.nextafter(edges.astype(np.float32), np.float32(10)),
+        ]
+    )
     s = np.concatenate([s, near, np.float32([1.0, 1.2, 2.3, 5.0])])
     want = np.floor(5 * s.astype(np.float64)).astype(np.int32)
     got = np.asarray(jax.jit(jax.vmap(R.window_size))(jnp.asarray(s)))
@@ -42,9 +47,12 @@ def test_canvas_equals_exact_size(nw):
     k, c = 6, 16
     keys = jax.random.split(jax.random.PRNGKey(nw), 8)
     params = (
-        jax.random.normal(keys[0], (3, 3, c, c)) * 0.2, jax.random.normal(keys[1], (c,)) * 0.1,
-        1 + 0.1 * jax.random.normal(keys[2], (c,)), 0.1 * jax.random.normal(keys[3], (c,)),
-        jax.random.normal(keys[4], (c,)), jnp.float32(0.3),
+        jax.random.normal(keys[0], (3, 3, c, c)) * 0.2,
+        jax.random.normal(keys[1], (c,)) * 0.1,
+        1 + 0.1 * jax.random.normal(keys[2], (c,)),
+        0.1 * jax.random.normal(keys[3], (c,)),
+        jax.random.normal(keys[4], (c,)),
+        jnp.float32(0.3),
     )
     other = jax.random.normal(keys[5], (k, 25, c))
     centre = jax.random.normal(keys[6], (k, c)) * 0.3

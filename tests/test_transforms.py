@@ -53,7 +53,7 @@ def test_vmap_equals_loop(jitted):
     b0, b1 = _images(2)
     batched = jax.jit(jax.vmap(apply, in_axes=(None, 0, 0)))(var, np.stack([a0, b0]), np.stack([a1, b1]))
     for i, single in enumerate((f(var, a0, a1), f(var, b0, b1))):
-        _assert_tree_close(jax.tree.map(lambda x: x[i], batched), single)
+        _assert_tree_close(jax.tree.map(lambda x, i=i: x[i], batched), single)
 
 
 def test_no_retrace_for_same_shapes(tiny_model):

@@ -155,9 +155,7 @@ def _pad(x, n, value=0):
     return jnp.pad(x, (0, n - x.shape[0]), constant_values=value)
 
 
-def coarse_assignment(
-    y0, y1, cas0, cas1, mask0_d8, mask1_d8, mask0_l0, mask1_l0, cfg, *, force_direction=None
-) -> CoarseResult:
+def coarse_assignment(y0, y1, cas0, cas1, mask0_d8, mask1_d8, mask0_l0, mask1_l0, cfg, *, force_direction=None) -> CoarseResult:
     """The coarse module at inference (spec 8.1-8.4) for one pair.
 
     y0 [L0, C], y1 [L1, C]; cas [h, w]; mask_d8 [h, w] bool; mask_l0 [h/4, w/4] bool.
@@ -194,9 +192,7 @@ def coarse_assignment(
         return Proposals(_pad(cell0, lq), _pad(partner, lq), _pad(score, lq), _pad(valid, lq, False))
 
     proposals = jax.lax.cond(direction == 1, dir1, dir0)
-    return CoarseResult(
-        scores, cells0, cells1, patches0, patches1, a1, a0, s0, s1, direction, scale, proposals
-    )
+    return CoarseResult(scores, cells0, cells1, patches0, patches1, a1, a0, s0, s1, direction, scale, proposals)
 
 
 def select_slots(proposals: Proposals, max_matches: int):

@@ -114,8 +114,22 @@ class FineModule(nnx.Module):
         return FineOutput(rel, std), inter
 
     def refine(
-        self, f2_0, f2_1, y0, y1, cell0, cell1, w0: int, w1: int, direction, scale, num_valid,
-        *, canvas_sizes, chunk: int, differentiable: bool = False,
+        self,
+        f2_0,
+        f2_1,
+        y0,
+        y1,
+        cell0,
+        cell1,
+        w0: int,
+        w1: int,
+        direction,
+        scale,
+        num_valid,
+        *,
+        canvas_sizes,
+        chunk: int,
+        differentiable: bool = False,
     ) -> FineOutput:
         """Refine K slots. Slots [0, num_valid) must hold the valid matches (invalid ones follow).
 
@@ -131,8 +145,10 @@ class FineModule(nnx.Module):
 
         def branch(canvas):
             if differentiable:
+
                 def run():
                     return self.chunk(*args, c0, c1, w0, w1, direction, nw, canvas)
+
                 return run
 
             def run():

@@ -87,9 +87,7 @@ class FeatureInteraction(nnx.Module):
 
         cas0, logit0, att0 = self._cas(x0_mid, hs0, hw0, m0)
         cas1, logit1, att1 = self._cas(x1_mid, hs1, hw1, m1)
-        return InteractionOutput(
-            y0, y1, cas0, cas1, x0_mid, x1_mid, hs0, hs1, q0, q1, logit0, logit1, att0, att1, x0, x1
-        )
+        return InteractionOutput(y0, y1, cas0, cas1, x0_mid, x1_mid, hs0, hs1, q0, q1, logit0, logit1, att0, att1, x0, x1)
 
     def _cas(self, x_mid, hs, hw, mask):
         h, w = hw

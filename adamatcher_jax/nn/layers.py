@@ -6,17 +6,15 @@ Flax defaults differ from PyTorch in ways that matter for parity: LayerNorm eps 
 
 from __future__ import annotations
 
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 
 def conv(cin: int, cout: int, k: int, stride: int = 1, *, bias: bool = False, rngs: nnx.Rngs) -> nnx.Conv:
     """PyTorch-style Conv2d (symmetric zero padding k//2) on NHWC tensors."""
     p = k // 2
-    return nnx.Conv(
-        cin, cout, (k, k), strides=stride, padding=((p, p), (p, p)), use_bias=bias, rngs=rngs
-    )
+    return nnx.Conv(cin, cout, (k, k), strides=stride, padding=((p, p), (p, p)), use_bias=bias, rngs=rngs)
 
 
 def linear(cin: int, cout: int, *, bias: bool = False, rngs: nnx.Rngs) -> nnx.Linear:
@@ -29,9 +27,7 @@ def layer_norm(d: int, *, rngs: nnx.Rngs) -> nnx.LayerNorm:
 
 def batch_norm(d: int, *, rngs: nnx.Rngs) -> nnx.BatchNorm:
     # PyTorch momentum 0.1 on the new statistic == flax momentum 0.9 on the old one.
-    return nnx.BatchNorm(
-        d, use_running_average=True, momentum=0.9, epsilon=1e-5, use_fast_variance=False, rngs=rngs
-    )
+    return nnx.BatchNorm(d, use_running_average=True, momentum=0.9, epsilon=1e-5, use_fast_variance=False, rngs=rngs)
 
 
 class GroupNorm(nnx.Module):

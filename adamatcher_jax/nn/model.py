@@ -115,9 +115,20 @@ class AdaMatcher(nnx.Module):
         slots, num = A.select_slots(coarse.proposals, cfg.max_matches)
         w0, w1 = W0 // 8, W1 // 8
         fine = self.fine_module.refine(
-            feats.f2_0, feats.f2_1, inter.y0, inter.y1, slots.cell0, slots.cell1, w0, w1,
-            coarse.direction, coarse.scale, jnp.minimum(num, slots.valid.shape[0]),
-            canvas_sizes=cfg.fine_canvas_sizes, chunk=cfg.fine_chunk, differentiable=differentiable,
+            feats.f2_0,
+            feats.f2_1,
+            inter.y0,
+            inter.y1,
+            slots.cell0,
+            slots.cell1,
+            w0,
+            w1,
+            coarse.direction,
+            coarse.scale,
+            jnp.minimum(num, slots.valid.shape[0]),
+            canvas_sizes=cfg.fine_canvas_sizes,
+            chunk=cfg.fine_chunk,
+            differentiable=differentiable,
         )
         matches = assemble_matches(slots, fine, coarse, inter, num, w0, w1, scale0, scale1, cfg.max_matches)
         if return_intermediates:
