@@ -20,7 +20,8 @@ def test_round_trip_official_weights(tmp_path):
     exported = convert.export_official(model)
     assert set(exported) == set(sd)
     for k in sd:
-        np.testing.assert_array_equal(exported[k].astype(sd[k].dtype), sd[k]) if "num_batches" not in k else None
+        if not k.endswith("num_batches_tracked"):
+            np.testing.assert_array_equal(exported[k].astype(sd[k].dtype), sd[k])
     path = tmp_path / "again.npz"
     convert.save_npz(model, path)
     again = convert.load_official(path)

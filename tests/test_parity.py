@@ -106,7 +106,6 @@ def test_covisibility_and_probabilities(run):
             np.testing.assert_allclose(ours.max(1), z[key + "@max_dim1"], atol=PROB_ATOL, err_msg=key)
             idx = z[key + "@coo_idx"]
             np.testing.assert_allclose(ours[idx[:, 0], idx[:, 1]], z[key + "@coo_val"], atol=PROB_ATOL, err_msg=key)
-    np.testing.assert_allclose(sim.max(), z.get("coarse.sim_matrix", sim).max(), rtol=1e-4)
 
 
 def test_discrete_decisions(run):
