@@ -55,7 +55,8 @@ def test_degenerate_images_give_valid_empty_or_finite(model, kind):
     if kind == "nan":
         assert not v.any()
     # constant images still differ by the positional encoding: matches may appear, finite ones
-    assert np.isfinite(np.asarray(out.scale)) and np.isfinite(np.asarray(out.covisibility0)).all() or kind == "nan"
+    if kind != "nan":
+        assert np.isfinite(np.asarray(out.scale)) and np.isfinite(np.asarray(out.covisibility0)).all()
 
 
 def test_config_validation():
