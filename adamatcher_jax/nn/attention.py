@@ -93,10 +93,20 @@ class MultiHeadAttention(nnx.Module):
         return self.merge(_merge_heads(msg))
 
 
-class DecoderLayer(nnx.Module):
-    """DETR-like pre-norm decoder layer with a ReLU FFN (spec 6.4)."""
+def dropout(x, rate: float, key):
+    """Inverted dropout; identity when key is None (evaluation)."""
+    if key is None or rate == 0.0:
+        return x
+    keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
+    return jnp.where(keep, x / (1.0 - rate), 0.0)
 
-    def __init__(self, d: int, nhead: int, *, rngs: nnx.Rngs):
+
+class DecoderLayer(nnx.Module):
+    """DETR-like pre-norm decoder layer with a ReLU FFN (spec 6.4); dropout 0.1 after both
+    attentions in training (the official dropout3 is never applied)."""
+
+    def __init__(self, d: int, nhead: int, *, rngs: nnx.Rngs, dropout_rate: float = 0.1):
+        self.dropout_rate = dropout_rate
         self.self_attn = MultiHeadAttention(d, nhead, rngs=rngs)
         self.multihead_attn = MultiHeadAttention(d, nhead, rngs=rngs)
         self.mlp_0 = linear(d, 2 * d, rngs=rngs)
@@ -105,12 +115,13 @@ class DecoderLayer(nnx.Module):
         self.norm2 = layer_norm(d, rngs=rngs)
         self.norm3 = layer_norm(d, rngs=rngs)
 
-    def __call__(self, tgt, memory, pos, memory_mask=None):
+    def __call__(self, tgt, memory, pos, memory_mask=None, key=None):
+        k1, k2 = (None, None) if key is None else jax.random.split(key)
         t2 = self.norm1(tgt)
         qk = t2 + pos
-        tgt = tgt + self.self_attn(qk, qk, t2)
+        tgt = tgt + dropout(self.self_attn(qk, qk, t2), self.dropout_rate, k1)
         t2 = self.norm2(tgt)
-        tgt = tgt + self.multihead_attn(t2 + pos, memory, memory, memory_mask)
+        tgt = tgt + dropout(self.multihead_attn(t2 + pos, memory, memory, memory_mask), self.dropout_rate, k2)
         return tgt + self.mlp_2(jax.nn.relu(self.mlp_0(self.norm3(tgt))))
 
 
@@ -118,9 +129,11 @@ class TransformerDecoder(nnx.Module):
     def __init__(self, d: int, nhead: int, num_layers: int, *, rngs: nnx.Rngs):
         self.layers = nnx.List([DecoderLayer(d, nhead, rngs=rngs) for _ in range(num_layers)])
 
-    def __call__(self, tgt, memory, pos, memory_mask=None):
+    def __call__(self, tgt, memory, pos, memory_mask=None, key=None):
+        """key: PRNG key for training-mode dropout (None = evaluation)."""
         outs = []
-        for layer in self.layers:
-            tgt = layer(tgt, memory, pos, memory_mask)
+        keys = [None] * len(self.layers) if key is None else list(jax.random.split(key, len(self.layers)))
+        for layer, k in zip(self.layers, keys):
+            tgt = layer(tgt, memory, pos, memory_mask, k)
             outs.append(tgt)
         return tgt, outs

@@ -71,13 +71,15 @@ class FeatureInteraction(nnx.Module):
         x0, x1 = sa(x0, x0, m0, m0), sa(x1, x1, m1, m1)
         return ca(x0, x1, m0, m1), ca(x1, x0, m1, m0)  # simultaneous update
 
-    def __call__(self, x0, x1, hw0, hw1, m0, m1) -> InteractionOutput:
-        """x0 [L0, C], x1 [L1, C] (features + PE); hw = (h, w) of the 1/8 grids; m = [L] bool masks."""
+    def __call__(self, x0, x1, hw0, hw1, m0, m1, key=None) -> InteractionOutput:
+        """x0 [L0, C], x1 [L1, C] (features + PE); hw = (h, w) of the 1/8 grids; m = [L] bool masks.
+        key: PRNG key of the training-mode dropout in the query decoder (None = evaluation)."""
+        k0, k1 = (None, None) if key is None else jax.random.split(key)
         x0, x1 = self._self_cross(self.layers1, x0, x1, m0, m1)
         pos = self.feature_embed[...]
         tgt = jnp.zeros_like(pos)
-        q0, _ = self.decoder(tgt, x0, pos, m0)
-        q1, _ = self.decoder(tgt, x1, pos, m1)
+        q0, _ = self.decoder(tgt, x0, pos, m0, k0)
+        q1, _ = self.decoder(tgt, x1, pos, m1, k1)
         (enc2,) = self.layers2
         x0_mid = enc2(x0, q1, m0, None)
         hs1 = enc2(q1, x0, None, m0)

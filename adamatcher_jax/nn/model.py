@@ -62,12 +62,12 @@ class AdaMatcher(nnx.Module):
         f8_1, f2_1 = self.backbone(image1[None])
         return Features(f8_0[0], f2_0[0], f8_1[0], f2_1[0])
 
-    def interact(self, f8_0, f8_1, mask0_d8, mask1_d8):
+    def interact(self, f8_0, f8_1, mask0_d8, mask1_d8, key=None):
         h0, w0, c = f8_0.shape
         h1, w1, _ = f8_1.shape
         x0 = (f8_0 + sine_position_table(h0, w0, c)).reshape(h0 * w0, c)
         x1 = (f8_1 + sine_position_table(h1, w1, c)).reshape(h1 * w1, c)
-        return self.feature_interaction(x0, x1, (h0, w0), (h1, w1), mask0_d8.reshape(-1), mask1_d8.reshape(-1))
+        return self.feature_interaction(x0, x1, (h0, w0), (h1, w1), mask0_d8.reshape(-1), mask1_d8.reshape(-1), key)
 
     # ---------------------------------------------------------------- forward
     def __call__(

@@ -1,0 +1,167 @@
+"""The official AdaMatcher loss (spec section 13; `AdaMatcherLoss`), static-shape and differentiable.
+
+Every term is computed for one pair; `adamatcher_loss` returns the total and a dict of every term.
+Batch it with `jax.vmap` (or the training step, which averages per-pair totals as the official
+loss averages L_M over the batch -- identical at the official batch size of 1 per device).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .supervision import GroundTruth
+
+ALPHA = 0.25
+GAMMA = 2.0
+CAS_WEIGHT = 0.5
+MATCH_WEIGHT = 1.0
+FINE_WEIGHT = 1.0
+WINDOW_RADIUS = 2  # 5 // 2
+
+
+def focal(x, pos, neg, weight=None, alpha: float = ALPHA, gamma: float = GAMMA):
+    """Focal loss with separate means over positives and negatives (official `mask_focal_loss`).
+
+    x: probabilities (clamped to [1e-6, 1 - 1e-6]); pos / neg: bool masks of the same shape;
+    weight: optional multiplier of the per-element losses (weight-0 elements still count in the
+    means). If one set is empty only the other mean is used.
+    """
+    x = jnp.clip(x, 1e-6, 1.0 - 1e-6)
+    lp = -alpha * (1.0 - x) ** gamma * jnp.log(x)
+    ln = -(1.0 - alpha) * x**gamma * jnp.log(1.0 - x)
+    if weight is not None:
+        lp = lp * weight
+        ln = ln * weight
+    n_pos = jnp.sum(pos)
+    n_neg = jnp.sum(neg)
+    mp = jnp.sum(jnp.where(pos, lp, 0.0)) / jnp.maximum(n_pos, 1).astype(x.dtype)
+    mn = jnp.sum(jnp.where(neg, ln, 0.0)) / jnp.maximum(n_neg, 1).astype(x.dtype)
+    return jnp.where((n_pos > 0) & (n_neg > 0), mp + mn, jnp.where(n_pos > 0, mp, mn))
+
+
+def covisibility_loss(cas, target, mask):
+    """Focal loss of the co-visibility probabilities [h, w] against the cell targets, on valid cells."""
+    m = jnp.asarray(mask, bool)
+    return focal(cas, (target == 1) & m, (target == 0) & m)
+
+
+def matching_loss(p0, p1, gt: GroundTruth, mask0_d8, mask1_d8):
+    """Focal loss on the dense probabilities of the direction with more ground-truth matches.
+
+    p1 [L0, L1] (softmax over image-0 cells), p0 [L1, L0]; direction 1 iff num1 > num0.
+    Weights are the products of the cell masks (1 without padding).
+    """
+    c = gt.coarse
+    m0 = jnp.asarray(mask0_d8, jnp.float32).reshape(-1)
+    m1 = jnp.asarray(mask1_d8, jnp.float32).reshape(-1)
+
+    def dir1():
+        pos = (jnp.arange(p1.shape[0])[:, None] == c.target1[None, :]) & c.valid1[None, :]
+        return focal(p1, pos, ~pos, m0[:, None] * m1[None, :])
+
+    def dir0():
+        pos = (jnp.arange(p0.shape[0])[:, None] == c.target0[None, :]) & c.valid0[None, :]
+        return focal(p0, pos, ~pos, m1[:, None] * m0[None, :])
+
+    return jax.lax.cond(gt.num1 > gt.num0, dir1, dir0), (gt.num1 > gt.num0).astype(jnp.int32)
+
+
+class FineRows(NamedTuple):
+    """Fine-stage rows of one pair (all in the fine direction).
+
+    direction [] int32: 1 if the query cells are in image 1 (refined points in image 0).
+    query [M] int32: query cell (1/8 grid of the query image); centre [M, 2]: window centre in
+        1/2-resolution pixels of the refined image (4 * partner cell);
+    rel [M, 2]: predicted expectation in [-1, 1]; std [M]: heatmap std; valid [M] bool: row used.
+    """
+
+    direction: jax.Array
+    query: jax.Array
+    centre: jax.Array
+    rel: jax.Array
+    std: jax.Array
+    valid: jax.Array
+
+
+def refinement_loss(rows: FineRows, gt: GroundTruth, w0: int, w1: int, scale0, scale1):
+    """Official fine loss of the rows' direction: squared error of the expectation against the GT
+    offset, weighted by normalised 1/std, over rows whose query point equals its GT grid point and
+    whose GT offset lies inside the window. Returns (loss, n_rows_kept, n_correct)."""
+    c = gt.coarse
+    d1 = rows.direction == 1
+    s0 = 2.0 * jnp.asarray(scale0, jnp.float32)
+    s1 = 2.0 * jnp.asarray(scale1, jnp.float32)
+    wq = jnp.where(d1, w1, w0)
+    grid_q = jnp.where(d1, c.grid1[jnp.minimum(rows.query, c.grid1.shape[0] - 1)], c.grid0[jnp.minimum(rows.query, c.grid0.shape[0] - 1)])
+    warp_q = jnp.where(d1, c.warp1[jnp.minimum(rows.query, c.warp1.shape[0] - 1)], c.warp0[jnp.minimum(rows.query, c.warp0.shape[0] - 1)])
+    s_q = jnp.where(d1, s1, s0)
+    s_o = jnp.where(d1, s0, s1)
+    gt_pt = jnp.round(grid_q / s_q)
+    pt = 4.0 * jnp.stack([rows.query % wq, rows.query // wq], -1).astype(jnp.float32)
+    keep = rows.valid & jnp.all(pt == gt_pt, -1)
+    gt_rel = (warp_q / s_o - rows.centre) / WINDOW_RADIUS
+    std = jnp.where(keep, rows.std, 1.0)
+    inv = 1.0 / jnp.maximum(std, 1e-10)
+    n_keep = jnp.sum(keep)
+    weight = jax.lax.stop_gradient(inv / (jnp.sum(jnp.where(keep, inv, 0.0)) / jnp.maximum(n_keep, 1)))
+    correct = keep & (jnp.max(jnp.abs(gt_rel), -1) < 1.0)
+    rel = jnp.where(correct[:, None], rows.rel, 0.0)
+    sq = jnp.sum((rel - jnp.where(correct[:, None], gt_rel, 0.0)) ** 2, -1)
+    n_corr = jnp.sum(correct)
+    loss = jnp.sum(jnp.where(correct, sq * weight, 0.0)) / jnp.maximum(n_corr, 1)
+    return loss, n_keep, n_corr
+
+
+def adamatcher_loss(
+    cas0,
+    cas1,
+    p0,
+    p1,
+    rows: FineRows,
+    gt: GroundTruth,
+    has_patches,
+    mask0_d8=None,
+    mask1_d8=None,
+    scale0=None,
+    scale1=None,
+):
+    """Total official loss of one pair and all its terms.
+
+    cas0 [h0, w0], cas1: co-visibility probabilities; p0 [L1, L0], p1 [L0, L1]: coarse softmaxes;
+    rows: the fine rows (training matches); has_patches []: both images have a (predicted or GT)
+    co-visible patch -- otherwise the total is L_cas alone (weight 1), as official.
+    Returns (total, terms) with terms cas0, cas1, cas, matching, matching_direction, refine,
+    refine_dir0, refine_dir1, fine_rows, fine_correct.
+    """
+    h0, w0 = cas0.shape
+    h1, w1 = cas1.shape
+    m0 = jnp.ones((h0, w0), bool) if mask0_d8 is None else jnp.asarray(mask0_d8, bool)
+    m1 = jnp.ones((h1, w1), bool) if mask1_d8 is None else jnp.asarray(mask1_d8, bool)
+    sc0 = jnp.ones((2,), jnp.float32) if scale0 is None else jnp.asarray(scale0, jnp.float32)
+    sc1 = jnp.ones((2,), jnp.float32) if scale1 is None else jnp.asarray(scale1, jnp.float32)
+    l_cas0 = covisibility_loss(cas0, gt.covis0, m0)
+    l_cas1 = covisibility_loss(cas1, gt.covis1, m1)
+    l_cas = l_cas0 + l_cas1
+    l_m, m_dir = matching_loss(p0, p1, gt, m0, m1)
+    l_ref, n_keep, n_corr = refinement_loss(rows, gt, w0, w1, sc0, sc1)
+    d1 = rows.direction == 1
+    has = jnp.asarray(has_patches, bool)
+    total = jnp.where(has, CAS_WEIGHT * l_cas + MATCH_WEIGHT * l_m + FINE_WEIGHT * l_ref, l_cas)
+    terms = {
+        "cas0": l_cas0,
+        "cas1": l_cas1,
+        "cas": l_cas,
+        "matching": l_m,
+        "matching_direction": m_dir,
+        "refine": l_ref,
+        "refine_dir0": jnp.where(d1, 0.0, l_ref),
+        "refine_dir1": jnp.where(d1, l_ref, 0.0),
+        "fine_rows": jnp.sum(rows.valid),
+        "fine_kept": n_keep,
+        "fine_correct": n_corr,
+        "total": total,
+    }
+    return total, terms
