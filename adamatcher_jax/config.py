@@ -97,6 +97,7 @@ def tiny(**overrides) -> AdaMatcherConfig:
         fine_groups=4,
         max_matches=512,
         fine_chunk=128,
+        fine_canvas_sizes=(5, 12, 25),  # fewer canvases: faster compiles, same results
     )
     return dataclasses.replace(base, **overrides)
 

@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from flax import nnx
 
 from ..losses import FineRows, adamatcher_loss
 from ..matching import assignment as A
@@ -259,7 +260,7 @@ def check_batch(batch: dict):
             raise ValueError(f"batch['{k}'] must have shape {shape}, got {tuple(batch[k].shape)}")
 
 
-def training_loss(model, batch: dict, key, *, padding: str = "exclude"):
+def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: bool = False):
     """Mean official loss over the pairs of `batch` in training mode, and per-pair diagnostics.
 
     model: `AdaMatcher` in training mode (`model.train()`: BatchNorm batch statistics are used
@@ -267,11 +268,11 @@ def training_loss(model, batch: dict, key, *, padding: str = "exclude"):
     [0, 1], optional mask0/mask1 [B, H, W] bool and scale0/scale1 [B, 2], and the geometry --
     'H_0to1' [B, 3, 3] or depth0/depth1/K0/K1/T_0to1 (+ T_1to0, size0/size1) per pair.
     Returns (loss, aux) with aux['terms'] (each [B]) and aux['direction'], aux['scale'], ...
+    remat: recompute the backbone and the per-pair stages in the backward pass (less memory).
     Matmul precision: call under `jax.default_matmul_precision(model.cfg.precision)` (the training
     step does); setting it here would put NNX's BatchNorm update in another trace context.
     """
     check_batch(batch)
-    cfg = model.cfg
     im0 = batch["image0"].astype(jnp.float32)
     im1 = batch["image1"].astype(jnp.float32)
     B, H0, W0, _ = im0.shape
@@ -283,12 +284,13 @@ def training_loss(model, batch: dict, key, *, padding: str = "exclude"):
     n_rows = num_train_rows(H0 * W0 // 64, H1 * W1 // 64)
     gt_fn, gt_keys = ground_truth_for(batch, (H0, W0), (H1, W1), padding)
     gts = jax.lax.map(lambda b: gt_fn(b), {k: batch[k] for k in gt_keys})
+    backbone = nnx.remat(lambda bb, x: bb(x)) if remat else (lambda bb, x: bb(x))
     if im0.shape == im1.shape:
-        f8, f2 = model.backbone(jnp.concatenate([im0, im1], 0))
+        f8, f2 = backbone(model.backbone, jnp.concatenate([im0, im1], 0))
         f8_0, f8_1, f2_0, f2_1 = f8[:B], f8[B:], f2[:B], f2[B:]
     else:
-        f8_0, f2_0 = model.backbone(im0)
-        f8_1, f2_1 = model.backbone(im1)
+        f8_0, f2_0 = backbone(model.backbone, im0)
+        f8_1, f2_1 = backbone(model.backbone, im1)
     keys = jax.random.split(key, B)
 
     def one(xs):
@@ -300,5 +302,5 @@ def training_loss(model, batch: dict, key, *, padding: str = "exclude"):
         diag = {"direction": out.direction, "scale": out.scale, "overlap": out.overlap, "num_proposals": out.num_proposals}
         return total, terms, diag
 
-    totals, terms, diag = jax.lax.map(one, (f8_0, f2_0, f8_1, f2_1, mask0, mask1, sc0, sc1, gts, keys))
+    totals, terms, diag = jax.lax.map(jax.checkpoint(one) if remat else one, (f8_0, f2_0, f8_1, f2_1, mask0, mask1, sc0, sc1, gts, keys))
     return jnp.mean(totals), {"terms": terms, "ground_truth": (gts.num0, gts.num1), **diag}

@@ -1,0 +1,135 @@
+"""The training step: one pure function of (state, batch, key), for one device or a device mesh.
+
+* Single device or GSPMD data parallelism: `jax.jit(step)` with the batch sharded along its first
+  axis (`shard_batch`); BatchNorm statistics are then global-batch statistics (the official
+  SyncBatchNorm) because the backbone reduces over the whole (sharded) batch axis.
+* `shard_map` / `pmap`: build the step with `axis_name=...`; gradients, metrics and BatchNorm
+  statistics are averaged over that axis.
+
+The optimizer is the official recipe (spec section 14): AdamW (0.9, 0.999, eps 1e-8), weight
+decay on all parameters, linear warm-up from `warmup_ratio * lr`, multi-step decay, global-norm
+clipping; gradient accumulation via `optax.MultiSteps`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from .forward import training_loss
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    lr: float = 4e-3  # TRUE_LR of the released 32-GPU recipe (8e-3 * 32 / 64)
+    warmup_steps: int = 3750
+    warmup_ratio: float = 0.1
+    milestones: tuple[int, ...] = ()  # steps at which the lr is multiplied by gamma
+    gamma: float = 0.5
+    weight_decay: float = 0.1
+    b1: float = 0.9
+    b2: float = 0.999
+    eps: float = 1e-8
+    clip_norm: float = 0.5
+    accumulate: int = 1  # gradient accumulation (micro-steps per update)
+
+
+def learning_rate(cfg: OptimConfig):
+    """Linear warm-up from warmup_ratio * lr over warmup_steps, then multi-step decay."""
+    warm = optax.linear_schedule(cfg.lr * cfg.warmup_ratio, cfg.lr, max(cfg.warmup_steps, 1))
+    decay = optax.piecewise_constant_schedule(cfg.lr, {int(m): cfg.gamma for m in cfg.milestones})
+
+    def schedule(step):
+        return jnp.where(step < cfg.warmup_steps, warm(step), decay(step))
+
+    return schedule
+
+
+def make_optimizer(cfg: OptimConfig) -> optax.GradientTransformation:
+    tx = optax.chain(
+        optax.clip_by_global_norm(cfg.clip_norm),
+        optax.adamw(learning_rate(cfg), b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay),
+    )
+    if cfg.accumulate > 1:
+        tx = optax.MultiSteps(tx, every_k_schedule=cfg.accumulate)
+    return tx
+
+
+class TrainState(NamedTuple):
+    """Everything a step changes: parameters, non-parameter model state (BatchNorm statistics),
+    optimizer state and the step counter."""
+
+    params: Any
+    rest: Any
+    opt_state: Any
+    step: jax.Array
+
+
+def init_state(model, tx) -> tuple[nnx.GraphDef, TrainState]:
+    """Split a model (put into training mode) into its graph and a `TrainState`."""
+    model.train()
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+    params = jax.tree.map(jnp.asarray, params)
+    return graphdef, TrainState(params, rest, tx.init(params), jnp.zeros((), jnp.int32))
+
+
+def make_train_step(graphdef, tx, *, precision: str = "highest", axis_name: str | None = None, padding: str = "exclude", remat: bool = False):
+    """Returns step(state, batch, key) -> (state, metrics). Pure; jit it (or shard_map / pmap it
+    with `axis_name`). `key` is folded with the step so a resumed run draws the same numbers."""
+
+    def step(state: TrainState, batch, key):
+        model = nnx.merge(graphdef, state.params, state.rest)
+        if axis_name is not None:
+            model.set_attributes(axis_name=axis_name, raise_if_not_found=False)
+        k = jax.random.fold_in(key, state.step)
+        if axis_name is not None:
+            k = jax.random.fold_in(k, jax.lax.axis_index(axis_name))
+
+        def loss_fn(m):
+            return training_loss(m, batch, k, padding=padding, remat=remat)
+
+        with jax.default_matmul_precision(precision):
+            (loss, aux), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
+        if axis_name is not None:
+            model.set_attributes(axis_name=None, raise_if_not_found=False)
+            grads = jax.lax.pmean(grads, axis_name)
+            loss = jax.lax.pmean(loss, axis_name)
+        _, _, rest = nnx.split(model, nnx.Param, ...)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        terms = {k_: jnp.mean(v) for k_, v in aux["terms"].items()}
+        metrics = {"loss": loss, "grad_norm": optax.global_norm(grads), **terms, "scale": jnp.mean(aux["scale"])}
+        if axis_name is not None:
+            metrics = jax.lax.pmean(metrics, axis_name)
+        return TrainState(params, rest, opt_state, state.step + 1), metrics
+
+    return step
+
+
+def data_mesh(devices=None, axis: str = "data"):
+    devices = np.asarray(jax.devices() if devices is None else devices)
+    return jax.sharding.Mesh(devices.reshape(-1), (axis,))
+
+
+def shard_batch(batch: dict, mesh, axis: str = "data") -> dict:
+    """Place a host batch on the mesh, split along the batch axis (which must divide evenly)."""
+    n = mesh.devices.size
+    out = {}
+    for k, v in batch.items():
+        v = np.asarray(v)
+        if v.shape[0] % n:
+            raise ValueError(f"batch['{k}'] has {v.shape[0]} pairs, not divisible by the {n} devices of the mesh")
+        out[k] = jax.device_put(v, NamedSharding(mesh, P(axis)))
+    return out
+
+
+def replicate(tree, mesh):
+    return jax.device_put(tree, NamedSharding(mesh, P()))
