@@ -207,10 +207,14 @@ def ground_truth_for(batch: dict, i_hw0, i_hw1, padding: str = "exclude"):
     """Per-pair ground-truth function for the geometry in `batch` (homography or depth + pose)."""
     if "H_0to1" in batch:
 
-        def fn(b):
-            return homography_ground_truth(b["H_0to1"], i_hw0, i_hw1, b.get("mask0"), b.get("mask1"), padding=padding)
+        def both(b, i):
+            m, v = b.get(f"mask{i}"), b.get(f"valid{i}")
+            return v if m is None else (m if v is None else m & v)
 
-        keys = ["H_0to1", "mask0", "mask1"]
+        def fn(b):
+            return homography_ground_truth(b["H_0to1"], i_hw0, i_hw1, both(b, 0), both(b, 1), padding=padding)
+
+        keys = ["H_0to1", "mask0", "mask1", "valid0", "valid1"]
     elif "depth0" in batch:
 
         def fn(b):
@@ -266,7 +270,8 @@ def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: b
     model: `AdaMatcher` in training mode (`model.train()`: BatchNorm batch statistics are used
     and the running statistics updated in place). batch: image0/image1 [B, H, W, 3] float in
     [0, 1], optional mask0/mask1 [B, H, W] bool and scale0/scale1 [B, 2], and the geometry --
-    'H_0to1' [B, 3, 3] or depth0/depth1/K0/K1/T_0to1 (+ T_1to0, size0/size1) per pair.
+    'H_0to1' [B, 3, 3] (+ valid0/valid1 [B, H, W]: pixels with content, used by the ground truth
+    only) or depth0/depth1/K0/K1/T_0to1 (+ T_1to0, size0/size1) per pair.
     Returns (loss, aux) with aux['terms'] (each [B]) and aux['direction'], aux['scale'], ...
     remat: recompute the backbone and the per-pair stages in the backward pass (less memory).
     Matmul precision: call under `jax.default_matmul_precision(model.cfg.precision)` (the training

@@ -1,0 +1,143 @@
+"""Training data with grain: synthetic homography pairs from a folder of photos.
+
+Every sample is a pure function of (seed, global index): the index picks the photo and seeds the
+geometric and photometric draws, so a grain iterator's state (`next_index`) is all a checkpoint
+needs to resume the exact stream. Shapes are static: images [S, S, 3] float32 in [0, 1], validity
+masks [S, S] (pixels that come from the photo) and the ground-truth homography [3, 3].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import grain
+import numpy as np
+
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".pgm", ".webp"}
+
+
+@dataclass(frozen=True)
+class SyntheticConfig:
+    size: int = 256  # output side (multiple of 32)
+    max_zoom: float = 4.0  # scale change between the two views: log-uniform in [1, max_zoom]
+    max_rotation: float = 30.0  # degrees, per view
+    max_perspective: float = 0.3  # corner displacement of the view quad, fraction of its half side
+    max_shift: float = 0.25  # centre offset between the views, fraction of the smaller view
+    photometric: bool = True
+    load_side: int = 720  # photos are downscaled so that their longest side is at most this
+
+
+def list_images(folders) -> list[Path]:
+    """All images under the given folders (recursive, sorted); errors name a missing or empty folder."""
+    paths = []
+    for f in [folders] if isinstance(folders, (str, Path)) else folders:
+        f = Path(f)
+        if not f.exists():
+            raise FileNotFoundError(f"image folder not found: {f}")
+        found = sorted(p for p in f.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not found:
+            raise FileNotFoundError(f"no images ({', '.join(sorted(IMAGE_SUFFIXES))}) under {f}")
+        paths += found
+    return paths
+
+
+def _load(path: Path, side: int) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError(f"cannot read image {path}")
+    h, w = img.shape[:2]
+    f = min(1.0, side / max(h, w))
+    if f < 1.0:
+        img = cv2.resize(img, (round(w * f), round(h * f)), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+def _view(rng, center, side, size, max_rot, max_persp):
+    """Homography from output pixels [0, size) to photo pixels: a rotated, perspective-jittered square."""
+    half = side / 2
+    a = math.radians(rng.uniform(-max_rot, max_rot))
+    c, s = math.cos(a), math.sin(a)
+    quad = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float64)
+    quad = quad + rng.uniform(-max_persp, max_persp, quad.shape)
+    quad = quad * half @ np.array([[c, s], [-s, c]]) + center
+    out = np.array([[0, 0], [size - 1, 0], [size - 1, size - 1], [0, size - 1]], np.float64)
+    return cv2.getPerspectiveTransform(out.astype(np.float32), quad.astype(np.float32)).astype(np.float64)
+
+
+def _photometric(rng, img):
+    x = img.astype(np.float32) / 255.0
+    x = x * rng.uniform(0.7, 1.3) + rng.uniform(-0.15, 0.15)
+    x = np.clip(x, 0, 1) ** rng.uniform(0.7, 1.4)
+    if rng.random() < 0.3:
+        k = int(rng.choice([3, 5]))
+        x = cv2.GaussianBlur(x, (k, k), 0)
+    x = x + rng.normal(0, rng.uniform(0, 0.03), x.shape).astype(np.float32)
+    return np.clip(x, 0, 1).astype(np.float32)
+
+
+def make_pair(photo: np.ndarray, rng: np.random.Generator, cfg: SyntheticConfig) -> dict:
+    """One synthetic pair from a photo: two views related by a homography with a zoom of up to
+    `max_zoom` between them (either image may be the zoomed-in one)."""
+    S = cfg.size
+    h, w = photo.shape[:2]
+    base = rng.uniform(0.45, 0.8) * min(h, w)
+    zoom = math.exp(rng.uniform(0, math.log(cfg.max_zoom)))
+    sides = [base, base / zoom] if rng.random() < 0.5 else [base / zoom, base]
+    small = min(sides)
+    c0 = np.array([rng.uniform(base / 2, w - base / 2), rng.uniform(base / 2, h - base / 2)]) if w > base and h > base else np.array([w / 2, h / 2])
+    c1 = c0 + rng.uniform(-cfg.max_shift, cfg.max_shift, 2) * small
+    M0 = _view(rng, c0, sides[0], S, cfg.max_rotation, cfg.max_perspective)
+    M1 = _view(rng, c1, sides[1], S, cfg.max_rotation, cfg.max_perspective)
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    ones = np.ones((h, w), np.uint8)
+    im0 = cv2.warpPerspective(photo, M0, (S, S), flags=flags, borderMode=cv2.BORDER_CONSTANT)
+    im1 = cv2.warpPerspective(photo, M1, (S, S), flags=flags, borderMode=cv2.BORDER_CONSTANT)
+    v0 = cv2.warpPerspective(ones, M0, (S, S), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
+    v1 = cv2.warpPerspective(ones, M1, (S, S), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
+    H = np.linalg.inv(M1) @ M0  # image-0 pixel -> photo -> image-1 pixel
+    H = H / H[2, 2]
+    if cfg.photometric:
+        x0, x1 = _photometric(rng, im0), _photometric(rng, im1)
+    else:
+        x0, x1 = im0.astype(np.float32) / 255, im1.astype(np.float32) / 255
+    return {"image0": x0, "image1": x1, "valid0": v0, "valid1": v1, "H_0to1": H.astype(np.float32)}
+
+
+class SyntheticPairs(grain.sources.RandomAccessDataSource if hasattr(grain.sources, "RandomAccessDataSource") else object):
+    """Random-access source of synthetic pairs: item i is deterministic in (seed, i)."""
+
+    def __init__(self, image_paths, cfg: SyntheticConfig = SyntheticConfig(), seed: int = 0, length: int = 10**9):
+        if cfg.size % 32:
+            raise ValueError(f"synthetic size must be a multiple of 32, got {cfg.size}")
+        self.paths = [Path(p) for p in image_paths]
+        if not self.paths:
+            raise ValueError("SyntheticPairs needs at least one image")
+        self.cfg = cfg
+        self.seed = seed
+        self.length = length
+        self._cache: dict[int, np.ndarray] = {}
+
+    def __len__(self):
+        return self.length
+
+    def photo(self, k: int) -> np.ndarray:
+        if k not in self._cache:
+            self._cache[k] = _load(self.paths[k], self.cfg.load_side)
+        return self._cache[k]
+
+    def __getitem__(self, i: int) -> dict:
+        rng = np.random.default_rng([self.seed, int(i)])
+        k = int(rng.integers(len(self.paths)))
+        return make_pair(self.photo(k), rng, self.cfg)
+
+
+def batches(source, batch_size: int, *, num_threads: int = 2, start: int = 0):
+    """A checkpointable grain iterator of stacked batches (dict of [B, ...] numpy arrays)."""
+    ds = grain.MapDataset.source(source)
+    if start:
+        ds = ds[start:]
+    ds = ds.batch(batch_size, drop_remainder=True)
+    return iter(ds.to_iter_dataset(grain.ReadOptions(num_threads=num_threads, prefetch_buffer_size=2 * max(num_threads, 1))))
