@@ -12,6 +12,8 @@ Accepted files: `.npz` of arrays keyed by the official names (the format of
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import re
 from collections.abc import Mapping
@@ -164,13 +166,31 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
     return {k: (v.astype(np.float32) if v.dtype == np.float16 else v) for k, v in sd.items()}
 
 
+CONFIG_KEY = "__adamatcher_config__"
+RUNTIME_FIELDS = ("max_matches", "fine_chunk", "precision")  # may differ from the saved config
+
+
 def load_official(path: str | os.PathLike, cfg: AdaMatcherConfig | None = None) -> AdaMatcher:
-    """Build a model from an official checkpoint or converted .npz."""
+    """Build a model from an official checkpoint or a converted / exported .npz.
+
+    Files written by `save_npz` carry their architecture config; it is used instead of `cfg`,
+    except for the runtime fields of `cfg` (max_matches, fine_chunk, precision).
+    """
+    sd = read_state_dict(path)
+    if CONFIG_KEY in sd:
+        saved = AdaMatcherConfig.from_dict(json.loads(str(sd.pop(CONFIG_KEY))))
+        if cfg is not None:
+            saved = dataclasses.replace(saved, **{f: getattr(cfg, f) for f in RUNTIME_FIELDS})
+        cfg = saved
     cfg = cfg or AdaMatcherConfig()
     model = nnx.eval_shape(lambda: AdaMatcher(cfg))  # no random init: every value is overwritten
-    return load_official_into(model, read_state_dict(path), source=os.fspath(path))
+    return load_official_into(model, sd, source=os.fspath(path))
 
 
-def save_npz(model: AdaMatcher, path: str | os.PathLike) -> None:
-    """Write our parameters in the official naming as .npz (float32)."""
-    np.savez(path, **export_official(model))
+def save_npz(model: AdaMatcher, path: str | os.PathLike, *, with_config: bool = True) -> None:
+    """Write our parameters in the official naming as .npz (float32), with the model config
+    (JSON, key `__adamatcher_config__`) unless with_config=False (e.g. for official tooling)."""
+    arrays = export_official(model)
+    if with_config:
+        arrays[CONFIG_KEY] = np.array(model.cfg.to_json())
+    np.savez(path, **arrays)

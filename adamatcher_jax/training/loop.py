@@ -1,0 +1,256 @@
+"""The training loop behind `train.py`: config -> model, data, step, checkpoints, logs, validation.
+
+A run directory holds `checkpoints/<step>/` (orbax; model + optimizer + step, data iterator
+state, config.json), `metrics.jsonl` (one JSON object per logged step and per validation) and
+`model.npz` (the final weights in the official naming, with their config; loadable by
+`adamatcher-jax match --weights`). Re-running with the same directory resumes exactly.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import jax
+import numpy as np
+from flax import nnx
+
+from ..config import PRESETS
+from ..convert import load_official, save_npz
+from ..nn.model import AdaMatcher
+from .checkpoint import Checkpointer
+from .data import SyntheticConfig, SyntheticPairs, batches, list_images
+from .step import OptimConfig, data_mesh, init_state, make_optimizer, make_train_step, replicate, shard_batch
+
+DEFAULTS = {
+    "model": {"preset": "tiny", "overrides": {}, "init": None},
+    "optim": {"lr": 2e-3, "warmup_steps": 100, "milestones": [], "accumulate": 1},
+    "data": {
+        "kind": "synthetic",
+        "images": ["../shared/data/natural"],
+        "size": 256,
+        "max_zoom": 4.0,
+        "max_rotation": 30.0,
+        "max_perspective": 0.3,
+        "seed": 0,
+        "num_threads": 2,
+        "val_images": None,
+        "val_pairs": 8,
+        "val_seed": 12345,
+    },
+    "train": {
+        "steps": 1000,
+        "batch_size": 2,
+        "log_every": 10,
+        "ckpt_every": 100,
+        "keep": 3,
+        "val_every": 200,
+        "seed": 0,
+        "precision": "highest",
+        "remat": False,
+        "padding": "exclude",
+        "data_parallel": "auto",
+    },
+}
+
+
+def merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if k.startswith("_"):
+            continue
+        if isinstance(v, dict) and isinstance(out.get(k), dict) and k != "overrides":
+            out[k] = merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def apply_overrides(cfg: dict, items) -> dict:
+    """`section.key=value` strings (value parsed as JSON when possible) -> new config."""
+    cfg = copy.deepcopy(cfg)
+    for item in items or []:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} must look like section.key=value")
+        path, raw = item.split("=", 1)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        keys = path.split(".")
+        d = cfg
+        for k in keys[:-1]:
+            if k not in d or not isinstance(d[k], dict):
+                raise KeyError(f"unknown config section {'.'.join(keys[:-1])!r} in override {item!r}")
+            d = d[k]
+        if keys[-1] not in d and keys[-2:-1] != ["overrides"]:
+            raise KeyError(f"unknown config key {path!r} (known: {', '.join(sorted(d))})")
+        d[keys[-1]] = value
+    return cfg
+
+
+def load_config(path=None, overrides=None) -> dict:
+    cfg = DEFAULTS
+    if path is not None:
+        p = Path(path)
+        if not p.exists():
+            raise FileNotFoundError(f"config file not found: {p}")
+        try:
+            cfg = merge(DEFAULTS, json.loads(p.read_text()))
+        except json.JSONDecodeError as e:
+            raise ValueError(f"config {p} is not valid JSON: {e}") from e
+    return apply_overrides(cfg, overrides)
+
+
+def model_config(cfg: dict):
+    m = cfg["model"]
+    if m["preset"] not in PRESETS:
+        raise KeyError(f"unknown model preset {m['preset']!r} (known: {', '.join(PRESETS)})")
+    return PRESETS[m["preset"]](**{k: tuple(v) if isinstance(v, list) else v for k, v in m["overrides"].items()})
+
+
+def build_data(cfg: dict, *, validation: bool = False):
+    d = cfg["data"]
+    if d["kind"] != "synthetic":
+        raise ValueError(f"data.kind {d['kind']!r} is not supported by this trainer (supported: 'synthetic')")
+    syn = SyntheticConfig(size=d["size"], max_zoom=d["max_zoom"], max_rotation=d["max_rotation"], max_perspective=d["max_perspective"])
+    if validation:
+        folders = d["val_images"] or d["images"]
+        return SyntheticPairs(list_images(folders), syn, seed=d["val_seed"], length=d["val_pairs"])
+    return SyntheticPairs(list_images(d["images"]), syn, seed=d["seed"])
+
+
+def validate(graphdef, state, pairs, max_matches: int = 512) -> dict:
+    """Eval-mode matching on held-out synthetic pairs: match precision (reprojection < 3 px under
+    the true homography), homography corner accuracy at 3 px (RANSAC 3 px) and #matches."""
+    model = nnx.merge(graphdef, state.params, state.rest)
+    model.eval()
+    from ..api import functional
+
+    apply, variables = functional(model)
+    fn = jax.jit(apply)
+    precs, errs, nums = [], [], []
+    for i in range(len(pairs)):
+        p = pairs[i]
+        out = jax.device_get(fn(variables, p["image0"], p["image1"], None, None, None, None))
+        v = np.asarray(out.valid)
+        k0, k1 = np.asarray(out.keypoints0)[v], np.asarray(out.keypoints1)[v]
+        nums.append(int(v.sum()))
+        H = p["H_0to1"].astype(np.float64)
+        if len(k0):
+            proj = cv2.perspectiveTransform(k0[None].astype(np.float64), H)[0]
+            precs.append(float(np.mean(np.linalg.norm(proj - k1, axis=1) < 3.0)))
+        else:
+            precs.append(0.0)
+        err = np.inf
+        if len(k0) >= 4:
+            Hest, _ = cv2.findHomography(k0, k1, cv2.RANSAC, 3.0)
+            if Hest is not None:
+                s = p["image0"].shape[0]
+                c = np.array([[[0, 0], [s - 1, 0], [s - 1, s - 1], [0, s - 1]]], np.float64)
+                err = float(np.mean(np.linalg.norm(cv2.perspectiveTransform(c, Hest) - cv2.perspectiveTransform(c, H), axis=-1)))
+        errs.append(err)
+    errs = np.asarray(errs)
+    return {
+        "precision@3px": float(np.mean(precs)),
+        "homography_acc@3px": float(np.mean(errs <= 3)),
+        "homography_acc@5px": float(np.mean(errs <= 5)),
+        "matches": float(np.mean(nums)),
+    }
+
+
+class Progress:
+    def __init__(self, total: int, start: int, stream=sys.stderr):
+        self.total, self.start, self.t0, self.stream = total, start, time.time(), stream
+
+    def update(self, step: int, loss: float, pairs_per_s: float):
+        done = step - self.start
+        el = time.time() - self.t0
+        rate = done / el if el > 0 else 0.0
+        eta = (self.total - step) / rate if rate > 0 else float("inf")
+        frac = step / max(self.total, 1)
+        bar = "#" * int(30 * frac) + "." * (30 - int(30 * frac))
+        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if np.isfinite(eta) else "--:--:--"
+        self.stream.write(f"\r[{bar}] {step}/{self.total} loss {loss:.4f} {rate:.2f} it/s {pairs_per_s:.2f} pairs/s ETA {eta_s}")
+        self.stream.flush()
+
+
+def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: int | None = None) -> dict:
+    """Run (or resume) training; returns a summary dict. `stop_after`: leave after this many steps
+    in this call (to train across sittings)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t = cfg["train"]
+    mcfg = model_config(cfg)
+    model = AdaMatcher(mcfg, rngs=nnx.Rngs(t["seed"]))
+    if cfg["model"].get("init"):
+        from ..convert import load_official_into, read_state_dict
+
+        load_official_into(model, read_state_dict(cfg["model"]["init"]), source=cfg["model"]["init"])
+    ocfg = OptimConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg["optim"].items()})
+    tx = make_optimizer(ocfg)
+    graphdef, state = init_state(model, tx)
+    ck = Checkpointer(out / "checkpoints", keep=t["keep"])
+    data_state = None
+    if ck.latest_step() is not None:
+        state, data_state, _ = ck.restore(state, cfg)
+        log(f"resumed from {ck.directory / str(ck.latest_step())} (step {int(state.step)})")
+    it = batches(build_data(cfg), t["batch_size"], num_threads=cfg["data"]["num_threads"])
+    if data_state is not None:
+        it.set_state(data_state)
+    val_pairs = build_data(cfg, validation=True) if t["val_every"] else None
+    step_fn = make_train_step(graphdef, tx, precision=t["precision"], padding=t["padding"], remat=t["remat"])
+    n_dev = jax.device_count()
+    parallel = n_dev > 1 if t["data_parallel"] == "auto" else bool(t["data_parallel"])
+    mesh = data_mesh() if parallel else None
+    if mesh is not None:
+        state = replicate(state, mesh)
+    step_fn = jax.jit(step_fn, donate_argnums=0)
+    key = jax.random.key(t["seed"])
+    start = int(state.step)
+    end = t["steps"] if stop_after is None else min(t["steps"], start + stop_after)
+    bar = Progress(t["steps"], start) if progress else None
+    metrics_path = out / "metrics.jsonl"
+    last = {}
+    t_last = time.time()
+    with metrics_path.open("a") as mf:
+        for s in range(start, end):
+            batch = next(it)
+            batch = shard_batch(batch, mesh) if mesh is not None else batch
+            state, m = step_fn(state, batch, key)
+            step = s + 1
+            if step % t["log_every"] == 0 or step == end:
+                m = {k: float(v) for k, v in jax.device_get(m).items()}
+                dt = time.time() - t_last
+                n = t["log_every"] if step % t["log_every"] == 0 else step - start
+                t_last = time.time()
+                rec = {"step": step, **m, "steps_per_s": n / dt, "pairs_per_s": n * t["batch_size"] / dt, "time": time.time()}
+                mf.write(json.dumps(rec) + "\n")
+                mf.flush()
+                last = rec
+                if bar:
+                    bar.update(step, m["loss"], rec["pairs_per_s"])
+                if not np.isfinite(m["loss"]):
+                    raise FloatingPointError(f"loss became {m['loss']} at step {step}; last checkpoint: {ck.latest_step()}")
+            if step % t["ckpt_every"] == 0 or step == end:
+                ck.save(step, jax.device_get(state), it.get_state(), cfg)
+            if val_pairs is not None and (step % t["val_every"] == 0 or step == t["steps"]):
+                v = validate(graphdef, jax.device_get(state), val_pairs)
+                mf.write(json.dumps({"step": step, "val": v, "time": time.time()}) + "\n")
+                mf.flush()
+                log(f"\nstep {step} validation: " + ", ".join(f"{k} {x:.3f}" for k, x in v.items()))
+    if bar:
+        sys.stderr.write("\n")
+    final = nnx.merge(graphdef, *jax.device_get((state.params, state.rest)))
+    final.eval()
+    save_npz(final, out / "model.npz")
+    return {"step": int(state.step), "last": last, "weights": str(out / "model.npz")}
+
+
+def load_trained(path):
+    """Model from a run's `model.npz` (or any exported .npz with its config)."""
+    return load_official(path)

@@ -1,0 +1,41 @@
+#!/usr/bin/env python3
+"""Train AdaMatcher (JAX): `python train.py --config configs/synthetic_tiny.json --out runs/NAME [--set k=v ...]`.
+
+Re-running with the same --out resumes from the latest checkpoint (model, optimizer, step and the
+data stream exactly). The resolved config is written next to every checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", help="JSON config (see configs/); defaults apply for missing keys")
+    ap.add_argument("--out", required=True, help="run directory (checkpoints, metrics.jsonl, model.npz)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="SECTION.KEY=VALUE", help="config overrides, e.g. train.steps=200")
+    ap.add_argument("--stop-after", type=int, default=None, help="leave after this many steps (resume later)")
+    ap.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    from adamatcher_jax.training.checkpoint import TrainCheckpointError
+    from adamatcher_jax.training.loop import load_config, train
+
+    try:
+        cfg = load_config(args.config, args.set)
+        if args.print_config:
+            print(json.dumps(cfg, indent=2, sort_keys=True))
+            return 0
+        summary = train(cfg, args.out, progress=not args.no_progress, stop_after=args.stop_after)
+    except (FileNotFoundError, KeyError, ValueError, TrainCheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
