@@ -1,0 +1,1 @@
+"""Evaluation: metrics (numpy + OpenCV), benchmark pipelines, baselines and reports."""
