@@ -8,9 +8,16 @@ import sys
 from pathlib import Path
 
 NO_WEIGHTS = (
-    "no default model is bundled yet: pass --weights PATH, an official AdaMatcher checkpoint (.ckpt/.pth, "
-    "needs torch) or a converted .npz (e.g. ../shared/reference/weights.npz, the parity fixture weights)"
+    "no default model is bundled in this installation: pass --weights PATH, an official AdaMatcher checkpoint "
+    "(.ckpt/.pth, needs torch), a converted .npz (e.g. ../shared/reference/weights.npz) or a train.py model.npz"
 )
+DEFAULT_MODEL = Path(__file__).resolve().parent / "assets" / "default_model.npz"
+
+
+def _default_weights() -> str:
+    if DEFAULT_MODEL.exists():
+        return str(DEFAULT_MODEL)
+    raise SystemExit(f"error: {NO_WEIGHTS}")
 
 
 def _resize(v: str):
@@ -43,12 +50,11 @@ def _matcher(args):
     from .config import AdaMatcherConfig
     from .matcher import Matcher
 
-    if not args.weights:
-        raise SystemExit(f"error: {NO_WEIGHTS}")
+    weights = args.weights or _default_weights()
     cfg = AdaMatcherConfig()
     if args.max_matches:
         cfg = replace(cfg, max_matches=args.max_matches)
-    return Matcher.from_weights(args.weights, cfg)
+    return Matcher.from_weights(weights, cfg)
 
 
 def _write(result, rgb0, rgb1, output, viz):
@@ -76,7 +82,7 @@ def cmd_match(args) -> int:
     from . import io
 
     if not args.weights:
-        raise SystemExit(f"error: {NO_WEIGHTS}")
+        _default_weights()
     _check_writable(args.output, "matches")
     _check_writable(args.viz, "picture")
     rgb0, rgb1 = io.read_image(args.image0), io.read_image(args.image1)
@@ -142,6 +148,59 @@ def cmd_convert(args) -> int:
     return 0
 
 
+BENCHMARKS = ("homography", "hpatches", "pose", "megadepth", "scannet")
+
+
+def _pairs_for(args):
+    from .evaluation import pipelines as P
+
+    b = args.benchmark
+    if b == "homography":
+        return P.homography_index(args.data)
+    if b == "hpatches":
+        return P.hpatches(args.data, args.subset)
+    if b == "pose":
+        if not args.pairs:
+            raise ValueError("pose needs --pairs FILE (.json/.npz with image0, image1, K0, K1, T_0to1)")
+        return P.pose_pairs(args.pairs)
+    if b == "megadepth":
+        if not args.pairs:
+            raise ValueError("megadepth needs --pairs SCENE_INFO.npz [...] and --data IMAGES_ROOT")
+        return P.megadepth_scene_info(args.pairs, args.data)
+    if not args.pairs or not args.intrinsics:
+        raise ValueError("scannet needs --pairs test.npz, --intrinsics intrinsics.npz and --data IMAGES_ROOT")
+    return P.scannet_test(args.pairs[0], args.intrinsics, args.data)
+
+
+def cmd_eval(args) -> int:
+    from .evaluation import pipelines as P
+
+    pairs = _pairs_for(args)
+    if args.sift:
+        matcher = P.SIFTMatcher()
+        label = "OpenCV SIFT"
+    else:
+        weights = args.weights or _default_weights()
+        matcher = P.AdaMatcherMatcher(
+            weights, resize=args.resize, square=args.square, max_matches=args.max_matches or 4096, assignment=args.assignment
+        )
+        label = f"AdaMatcher-JAX ({matcher.settings['weights']})"
+    out = args.out or f"eval/{args.benchmark}_{'sift' if args.sift else 'adamatcher'}"
+    s = P.evaluate(pairs, matcher, out, benchmark=args.benchmark, protocol={"ransac_runs": args.ransac_runs}, overwrite=args.overwrite)
+    kind = "homography" if pairs and pairs[0].kind == "homography" else "pose"
+    keys = (
+        ["acc@1px", "acc@3px", "acc@5px", "auc@3px", "auc@5px", "auc@10px", "mma@1", "mma@3", "mma@5"]
+        if kind == "homography"
+        else ["auc@5", "auc@10", "auc@20", "prec@1e-04", "prec@5e-04", "median_error"]
+    )
+    table = P.markdown_table({label: s}, keys + ["mean_matches"])
+    (Path(out) / "results.md").write_text(table + "\n")
+    P.plot_accuracy({label: s}, Path(out) / "accuracy.png", kind=kind, max_t=10 if kind == "homography" else 20)
+    print(table)
+    print(f"summary: {Path(out) / 'summary.json'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="adamatcher-jax", description="AdaMatcher feature matching in JAX")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -178,6 +237,20 @@ def build_parser() -> argparse.ArgumentParser:
     mp.add_argument("--overwrite", action="store_true", help="recompute pairs whose output exists")
     mp.set_defaults(func=cmd_match_pairs)
 
+    e = sub.add_parser("eval", help="evaluate on a benchmark (homography index, HPatches, pose pairs, MegaDepth, ScanNet)")
+    e.add_argument("benchmark", choices=BENCHMARKS)
+    e.add_argument("--data", required=True, help="dataset root (shared/data for 'homography'; images root for megadepth/scannet)")
+    e.add_argument("--pairs", nargs="*", help="pairs file(s): pose .json/.npz, MegaDepth scene-info .npz, ScanNet test.npz")
+    e.add_argument("--intrinsics", help="ScanNet intrinsics.npz")
+    e.add_argument("--subset", default="all", choices=["all", "i", "v"], help="HPatches subset")
+    common(e)
+    e.add_argument("--sift", action="store_true", help="evaluate the OpenCV SIFT baseline instead of the model")
+    e.add_argument("--assignment", default="adaptive", choices=["adaptive", "one_to_one"], help="coarse assignment (ablation)")
+    e.add_argument("--ransac-runs", type=int, default=1, help="average the pose error over this many RANSAC runs")
+    e.add_argument("--out", help="output directory (default eval/<benchmark>_<method>)")
+    e.add_argument("--overwrite", action="store_true", help="recompute and replace results of other settings")
+    e.set_defaults(func=cmd_eval)
+
     c = sub.add_parser("convert", help="convert an official checkpoint to .npz (needs torch for .ckpt)")
     c.add_argument("checkpoint")
     c.add_argument("output")
@@ -189,7 +262,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (FileNotFoundError, IsADirectoryError, ValueError, OSError, ImportError) as e:
+    except (FileNotFoundError, IsADirectoryError, ValueError, OSError, ImportError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 

@@ -31,6 +31,11 @@ class AdaMatcherConfig:
     inference_conf_threshold: float = 0.5  # proposal threshold on the cell probability
     patch_limit: int = 5  # many-to-one: each cell keeps at most this many partners (top-k)
     max_scale: float = 5.0  # clamp of the estimated scale between the images
+    # "adaptive" (AdaMatcher) or "one_to_one": LoFTR-style mutual nearest neighbours of the dual
+    # softmax P1 * P0^T above `one_to_one_threshold` (ablation of adaptive assignment; image-0 cells
+    # query, image-1 points are refined, the estimated scale still aligns the windows)
+    assignment: str = "adaptive"
+    one_to_one_threshold: float = 0.2
     # --- fine refinement (spec section 9) ---
     d_fine: int = 128  # 1/2-resolution feature width (= block_dims[0])
     fine_groups: int = 32  # GroupNorm groups of the heatmap head
@@ -58,6 +63,8 @@ class AdaMatcherConfig:
             raise ValueError(f"fine_canvas_sizes must be increasing and start at 5, got {sizes}")
         if sizes[-1] < int(5 * self.max_scale):
             raise ValueError(f"fine_canvas_sizes must reach floor(5*max_scale) = {int(5 * self.max_scale)}, got {sizes}")
+        if self.assignment not in ("adaptive", "one_to_one"):
+            raise ValueError(f"assignment must be 'adaptive' or 'one_to_one', got {self.assignment!r}")
         if self.max_matches < 1 or self.fine_chunk < 1:
             raise ValueError("max_matches and fine_chunk must be positive")
 

@@ -111,9 +111,17 @@ def test_wrong_architecture_weights_list_keys(tmp_path, capsys):
     assert "wrong shapes" in err and "backbone.conv1.weight" in err
 
 
-def test_no_weights_explains():
+def test_no_weights_explains(tmp_path, monkeypatch):
+    monkeypatch.setattr(cli, "DEFAULT_MODEL", tmp_path / "absent.npz")  # an installation without the bundled model
+    with pytest.raises(SystemExit, match="--weights"):
+        cli.main(["match", "a.jpg", "b.jpg"])
+
+
+def test_default_model_is_used_without_weights():
+    if not cli.DEFAULT_MODEL.exists():
+        pytest.skip("no bundled default model in this checkout")
     p = subprocess.run([sys.executable, "-m", "adamatcher_jax.cli", "match", "a.jpg", "b.jpg"], capture_output=True, text=True, cwd=REPO)
-    assert p.returncode != 0 and "--weights" in p.stderr and "Traceback" not in p.stderr
+    assert p.returncode == 2 and "image not found" in p.stderr and "Traceback" not in p.stderr
 
 
 def test_match_pairs_skips_and_reports_failures(tmp_path, weights):

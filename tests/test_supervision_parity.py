@@ -111,13 +111,28 @@ def fixture_loss(z, lz, gt, variant):
     if "input.mask0_d8" in z:
         masks = dict(mask0_d8=z["input.mask0_d8"][0], mask1_d8=z["input.mask1_d8"][0])
     _, terms = adamatcher_loss(
-        lz[src + "cas_score0"][0], lz[src + "cas_score1"][0], p0, p1, rows, gt, has, scale0=z["input.scale0"][0], scale1=z["input.scale1"][0], **masks
+        lz[src + "cas_score0"][0],
+        lz[src + "cas_score1"][0],
+        p0,
+        p1,
+        rows,
+        gt,
+        has,
+        scale0=z["input.scale0"][0],
+        scale1=z["input.scale1"][0],
+        **masks,
     )
     return terms
 
 
 def check_terms(terms, lz, variant, rtol):
-    for ours_k, ref_k in (("cas0", "cas0"), ("cas1", "cas1"), ("refine_dir0", "refine_dir0"), ("refine_dir1", "refine_dir1"), ("total", "total")):
+    for ours_k, ref_k in (
+        ("cas0", "cas0"),
+        ("cas1", "cas1"),
+        ("refine_dir0", "refine_dir0"),
+        ("refine_dir1", "refine_dir1"),
+        ("total", "total"),
+    ):
         ref = float(lz[f"{variant}loss.{ref_k}"])
         np.testing.assert_allclose(float(terms[ours_k]), ref, rtol=rtol, atol=1e-12, err_msg=f"{variant}{ref_k}")
     m = lz[f"{variant}loss.matching_per_element"]

@@ -84,7 +84,11 @@ def symmetric_epipolar_distance(pts0, pts1, T_0to1, K0, K1):
 
 def epipolar_precision(pts0, pts1, T_0to1, K0, K1, thresholds=(1e-4, 5e-4)) -> dict:
     """Fraction of matches with squared symmetric epipolar distance < thr (0 for no matches)."""
-    d = symmetric_epipolar_distance(np.asarray(pts0, np.float64), np.asarray(pts1, np.float64), T_0to1, K0, K1) if len(pts0) else np.zeros(0)
+    d = (
+        symmetric_epipolar_distance(np.asarray(pts0, np.float64), np.asarray(pts1, np.float64), T_0to1, K0, K1)
+        if len(pts0)
+        else np.zeros(0)
+    )
     return {f"prec@{t:.0e}": float(np.mean(d < t)) if len(d) else 0.0 for t in thresholds}
 
 

@@ -63,7 +63,15 @@ def homography_index(root) -> list[Pair]:
         if H.shape != (3, 3):
             raise ValueError(f"{base / e['H_0to1']}: expected a 3x3 matrix, got {H.shape}")
         pid = f"{e.get('scene', '')}/{Path(e['image0']).stem}-{Path(e['image1']).stem}"
-        pairs.append(Pair(pid, _need(base / e["image0"], "image"), _need(base / e["image1"], "image"), H_0to1=H, meta={"scene": e.get("scene"), "type": e.get("type")}))
+        pairs.append(
+            Pair(
+                pid,
+                _need(base / e["image0"], "image"),
+                _need(base / e["image1"], "image"),
+                H_0to1=H,
+                meta={"scene": e.get("scene"), "type": e.get("type")},
+            )
+        )
     return pairs
 
 
@@ -79,7 +87,9 @@ def hpatches(root, subset: str = "all") -> list[Pair]:
             continue
         for k in range(2, 7):
             H = np.loadtxt(_need(s / f"H_1_{k}", "homography file"))
-            pairs.append(Pair(f"{s.name}/1-{k}", _need(s / "1.ppm", "image"), _need(s / f"{k}.ppm", "image"), H_0to1=H, meta={"scene": s.name}))
+            pairs.append(
+                Pair(f"{s.name}/1-{k}", _need(s / "1.ppm", "image"), _need(s / f"{k}.ppm", "image"), H_0to1=H, meta={"scene": s.name})
+            )
     return pairs
 
 
@@ -112,7 +122,16 @@ def pose_pairs(path) -> list[Pair]:
         if T.shape != (4, 4):
             raise ValueError(f"{path}: pair {i} T_0to1 must be 4x4, got {T.shape}")
         pid = f"{e.get('scene', '')}/{Path(str(e['image0'])).stem}-{Path(str(e['image1'])).stem}"
-        pairs.append(Pair(pid, resolve(e["image0"]), resolve(e["image1"]), K0=np.asarray(e["K0"], np.float64), K1=np.asarray(e["K1"], np.float64), T_0to1=T))
+        pairs.append(
+            Pair(
+                pid,
+                resolve(e["image0"]),
+                resolve(e["image1"]),
+                K0=np.asarray(e["K0"], np.float64),
+                K1=np.asarray(e["K1"], np.float64),
+                T_0to1=T,
+            )
+        )
     return pairs
 
 
@@ -154,7 +173,17 @@ def scannet_test(npz_path, intrinsics_path, images_root) -> list[Pair]:
         p0 = root / scene / "color" / f"{int(name[2])}.jpg"
         p1 = root / scene / "color" / f"{int(name[3])}.jpg"
         T = np.concatenate([np.asarray(rel, np.float64).reshape(3, 4), [[0, 0, 0, 1]]], 0)
-        pairs.append(Pair(f"{scene}/{int(name[2])}-{int(name[3])}", _need(p0, "image"), _need(p1, "image"), K0=K, K1=K, T_0to1=T, meta={"resize": (640, 480)}))
+        pairs.append(
+            Pair(
+                f"{scene}/{int(name[2])}-{int(name[3])}",
+                _need(p0, "image"),
+                _need(p1, "image"),
+                K0=K,
+                K1=K,
+                T_0to1=T,
+                meta={"resize": (640, 480)},
+            )
+        )
     return pairs
 
 
@@ -182,8 +211,10 @@ class SIFTMatcher:
         if d0 is None or d1 is None or len(kp0) < 2 or len(kp1) < 2:
             return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
         knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2)
-        good = [(m.distance / max(n.distance, 1e-12), m) for m, n in (x for x in knn if len(x) == 2) if m.distance < self.ratio * n.distance]
-        good.sort(key=lambda x: x[0])
+        good = [
+            (m.distance / max(n.distance, 1e-12), m) for m, n in (x for x in knn if len(x) == 2) if m.distance < self.ratio * n.distance
+        ]
+        good.sort(key=lambda x: x[1].distance)  # most confident = smallest descriptor distance
         good = good[: self.max_matches]
         k0 = np.array([kp0[m.queryIdx].pt for _, m in good], np.float32).reshape(-1, 2)
         k1 = np.array([kp1[m.trainIdx].pt for _, m in good], np.float32).reshape(-1, 2)
@@ -230,7 +261,13 @@ class AdaMatcherMatcher:
 def versions() -> dict:
     import jax
 
-    out = {"python": sys.version.split()[0], "numpy": np.__version__, "opencv": cv2.__version__, "jax": jax.__version__, "platform": platform.platform()}
+    out = {
+        "python": sys.version.split()[0],
+        "numpy": np.__version__,
+        "opencv": cv2.__version__,
+        "jax": jax.__version__,
+        "platform": platform.platform(),
+    }
     try:
         import flax
 
@@ -250,7 +287,9 @@ def _bar(i, n, t0, stream=sys.stderr):
     stream.flush()
 
 
-def evaluate(pairs, matcher, out_dir, *, benchmark: str, protocol: dict | None = None, overwrite: bool = False, progress: bool = True) -> dict:
+def evaluate(
+    pairs, matcher, out_dir, *, benchmark: str, protocol: dict | None = None, overwrite: bool = False, progress: bool = True
+) -> dict:
     """Match and score every pair; returns (and writes) the summary with per-pair results."""
     out = Path(out_dir)
     protocol = {"ransac_pose_px": 0.5, "ransac_conf": 0.99999, "ransac_homography_px": 3.0, "ransac_runs": 1, **(protocol or {})}

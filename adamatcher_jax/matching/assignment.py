@@ -172,6 +172,9 @@ def coarse_assignment(y0, y1, cas0, cas1, mask0_d8, mask1_d8, mask0_l0, mask1_l0
     s1 = overlap_score(a1, patches0.reshape(-1), m1, cfg.conf_threshold)
     s0 = overlap_score(a0, patches1.reshape(-1), m0, cfg.conf_threshold)
     direction, scale = direction_and_scale(s0, s1, cfg.max_scale)
+    if getattr(cfg, "assignment", "adaptive") == "one_to_one":
+        proposals = mutual_nearest_proposals(scores, m0, m1, cfg.one_to_one_threshold, max(l0, l1))
+        return CoarseResult(scores, cells0, cells1, patches0, patches1, a1, a0, s0, s1, jnp.int32(0), scale, proposals)
     if force_direction is not None:
         direction = jnp.asarray(force_direction, jnp.int32)
 
@@ -193,6 +196,18 @@ def coarse_assignment(y0, y1, cas0, cas1, mask0_d8, mask1_d8, mask0_l0, mask1_l0
 
     proposals = jax.lax.cond(direction == 1, dir1, dir0)
     return CoarseResult(scores, cells0, cells1, patches0, patches1, a1, a0, s0, s1, direction, scale, proposals)
+
+
+def mutual_nearest_proposals(scores: CoarseScores, mask0, mask1, threshold: float, lq: int) -> Proposals:
+    """LoFTR-style one-to-one assignment: conf = P1 * P0^T (dual softmax), mutual nearest
+    neighbours above threshold; one slot per image-0 cell (direction 0)."""
+    conf = jax.lax.stop_gradient(scores.p1 * scores.p0.T) * (mask0[:, None] & mask1[None, :]).astype(scores.p1.dtype)
+    j = jnp.argmax(conf, axis=1).astype(jnp.int32)
+    i_back = jnp.argmax(conf, axis=0)
+    score = jnp.take_along_axis(conf, j[:, None], axis=1)[:, 0]
+    l0 = conf.shape[0]
+    valid = (score > threshold) & (i_back[j] == jnp.arange(l0))
+    return Proposals(_pad(jnp.arange(l0, dtype=jnp.int32), lq), _pad(j, lq), _pad(score, lq), _pad(valid, lq, False))
 
 
 def select_slots(proposals: Proposals, max_matches: int):

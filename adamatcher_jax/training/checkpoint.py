@@ -63,9 +63,7 @@ class Checkpointer:
                 )
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state_like)
         try:
-            out = self.manager.restore(
-                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore())
-            )
+            out = self.manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore()))
         except Exception as e:  # noqa: BLE001
             raise TrainCheckpointError(f"checkpoint {path} is unreadable or does not fit the model: {type(e).__name__}: {e}") from e
         return out["state"], out["data"], saved_cfg

@@ -87,7 +87,11 @@ def make_pair(photo: np.ndarray, rng: np.random.Generator, cfg: SyntheticConfig)
     zoom = math.exp(rng.uniform(0, math.log(cfg.max_zoom)))
     sides = [base, base / zoom] if rng.random() < 0.5 else [base / zoom, base]
     small = min(sides)
-    c0 = np.array([rng.uniform(base / 2, w - base / 2), rng.uniform(base / 2, h - base / 2)]) if w > base and h > base else np.array([w / 2, h / 2])
+    c0 = (
+        np.array([rng.uniform(base / 2, w - base / 2), rng.uniform(base / 2, h - base / 2)])
+        if w > base and h > base
+        else np.array([w / 2, h / 2])
+    )
     c1 = c0 + rng.uniform(-cfg.max_shift, cfg.max_shift, 2) * small
     M0 = _view(rng, c0, sides[0], S, cfg.max_rotation, cfg.max_perspective)
     M1 = _view(rng, c1, sides[1], S, cfg.max_rotation, cfg.max_perspective)

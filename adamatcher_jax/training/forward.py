@@ -198,9 +198,7 @@ def pair_forward(model, f8_0, f2_0, f8_1, f2_1, mask0, mask1, gt: GroundTruth, k
     centre = 4.0 * jnp.stack([partner % w_o, partner // w_o], -1).astype(jnp.float32)
     rows = FineRows(direction, query, centre, fine.rel, fine.std, valid)
     has = jnp.any(train0) & jnp.any(train1)
-    return PairOutputs(
-        inter.cas0, inter.cas1, scores.p0, scores.p1, rows, has, direction, scale, jnp.stack([s0, s1]), jnp.sum(props.valid)
-    )
+    return PairOutputs(inter.cas0, inter.cas1, scores.p0, scores.p1, rows, has, direction, scale, jnp.stack([s0, s1]), jnp.sum(props.valid))
 
 
 def ground_truth_for(batch: dict, i_hw0, i_hw1, padding: str = "exclude"):

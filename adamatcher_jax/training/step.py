@@ -81,7 +81,9 @@ def init_state(model, tx) -> tuple[nnx.GraphDef, TrainState]:
     return graphdef, TrainState(params, rest, tx.init(params), jnp.zeros((), jnp.int32))
 
 
-def make_train_step(graphdef, tx, *, precision: str = "highest", axis_name: str | None = None, padding: str = "exclude", remat: bool = False):
+def make_train_step(
+    graphdef, tx, *, precision: str = "highest", axis_name: str | None = None, padding: str = "exclude", remat: bool = False
+):
     """Returns step(state, batch, key) -> (state, metrics). Pure; jit it (or shard_map / pmap it
     with `axis_name`). `key` is folded with the step so a resumed run draws the same numbers."""
 
