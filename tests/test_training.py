@@ -1,0 +1,165 @@
+"""Training: loss and gradients of the tiny preset, exact resume, checkpoint errors, data parallel."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+from flax import nnx
+
+from adamatcher_jax import AdaMatcher, tiny
+from adamatcher_jax.training.checkpoint import Checkpointer, TrainCheckpointError
+from adamatcher_jax.training.data import SyntheticConfig, SyntheticPairs, batches, list_images
+from adamatcher_jax.training.loop import apply_overrides, load_config, train
+from adamatcher_jax.training.step import OptimConfig, init_state, make_optimizer, make_train_step
+
+from .conftest import DATA, REPO, require
+
+pytestmark = pytest.mark.slow
+
+
+def smoke_config(**over):
+    images = str(require(DATA / "natural"))
+    sets = [f'data.images=["{images}"]', "train.steps=4"] + [f"{k}={v}" for k, v in over.items()]
+    return load_config(REPO / "configs" / "tiny_smoke.json", sets)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    cfg = smoke_config()
+    a = tmp_path_factory.mktemp("straight")
+    b = tmp_path_factory.mktemp("resumed")
+    train(cfg, a, progress=False)
+    train(cfg, b, progress=False, stop_after=2)  # interrupted after 2 steps ...
+    assert Checkpointer(b / "checkpoints").latest_step() == 2
+    train(cfg, b, progress=False)  # ... and resumed to 4
+    return cfg, a, b
+
+
+def _restore(cfg, run):
+    tx = make_optimizer(OptimConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg["optim"].items()}))
+    _, like = init_state(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), tx)
+    return Checkpointer(run / "checkpoints").restore(like, cfg)
+
+
+def test_resume_is_exact(runs):
+    cfg, a, b = runs
+    sa, da, _ = _restore(cfg, a)
+    sb, db, _ = _restore(cfg, b)
+    assert int(sa.step) == int(sb.step) == 4
+    for x, y in zip(jax.tree.leaves((sa.params, sa.rest, sa.opt_state)), jax.tree.leaves((sb.params, sb.rest, sb.opt_state))):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert da == db
+    # the next batch after the restored iterator state is identical
+    src = SyntheticPairs(list_images(cfg["data"]["images"]), SyntheticConfig(size=cfg["data"]["size"]), seed=cfg["data"]["seed"])
+    nxt = []
+    for d in (da, db):
+        it = batches(src, cfg["train"]["batch_size"], num_threads=1)
+        it.set_state(d)
+        nxt.append(next(it))
+    for k in nxt[0]:
+        np.testing.assert_array_equal(nxt[0][k], nxt[1][k])
+    with np.load(a / "model.npz") as za, np.load(b / "model.npz") as zb:
+        assert za.files == zb.files
+        for k in za.files:
+            np.testing.assert_array_equal(za[k], zb[k])
+    # metrics of the resumed run continue the straight run's numbers
+    la = [json.loads(x) for x in (a / "metrics.jsonl").read_text().splitlines()]
+    lb = [json.loads(x) for x in (b / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lb] == [1, 2, 3, 4]
+    assert [r["loss"] for r in la] == [r["loss"] for r in lb]
+
+
+def test_gradient_finite_nonzero_and_steps_lower_the_loss(runs):
+    """The issue-3 check: on ONE synthetic pair, the total loss has finite, non-zero gradients and a
+    few AdamW steps lower it."""
+    cfg, _, _ = runs
+    src = SyntheticPairs(list_images(cfg["data"]["images"]), SyntheticConfig(size=256), seed=0)
+    batch = next(batches(src, 1, num_threads=1))
+    tx = make_optimizer(OptimConfig(lr=1e-3, warmup_steps=0))
+    gd, state = init_state(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), tx)
+    step = jax.jit(make_train_step(gd, tx), donate_argnums=0)
+    losses, norms = [], []
+    for _ in range(4):
+        state, m = step(state, batch, jax.random.key(0))
+        losses.append(float(m["loss"]))
+        norms.append(float(m["grad_norm"]))
+    assert all(np.isfinite(norms)) and min(norms) > 0
+    assert all(np.isfinite(losses)) and losses[-1] < losses[0]
+    leaves = jax.tree.leaves(state.params)
+    assert all(np.isfinite(np.asarray(x)).all() for x in leaves)
+
+
+def test_incompatible_or_corrupt_checkpoint_is_refused(runs, tmp_path):
+    cfg, _, b = runs
+    with pytest.raises(TrainCheckpointError, match="different 'optim'"):
+        train(apply_overrides(cfg, ["optim.lr=0.5"]), b, progress=False)
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(b, broken)
+    for f in (broken / "checkpoints" / "4" / "state").rglob("*"):
+        if f.is_file() and f.stat().st_size > 1000:
+            f.write_bytes(b"garbage")
+    with pytest.raises(TrainCheckpointError, match="unreadable"):
+        _restore(cfg, broken)
+
+
+def test_train_cli_config_and_errors(tmp_path):
+    run = [sys.executable, str(REPO / "train.py"), "--config", str(REPO / "configs" / "tiny_smoke.json"), "--out", str(tmp_path)]
+    p = subprocess.run(run + ["--set", "train.steps=3", "--print-config"], capture_output=True, text=True)
+    assert p.returncode == 0 and json.loads(p.stdout)["train"]["steps"] == 3
+    p = subprocess.run(run + ["--set", "train.stepz=3"], capture_output=True, text=True)
+    assert p.returncode == 2 and "unknown config key" in p.stderr and "Traceback" not in p.stderr
+    p = subprocess.run(run + ["--set", 'data.images=["/nonexistent"]'], capture_output=True, text=True)
+    assert p.returncode == 2 and "image folder not found" in p.stderr
+
+
+SHARDED = textwrap.dedent(
+    """
+    import os, sys, json
+    import jax, numpy as np, optax
+    from flax import nnx
+    sys.path.insert(0, {repo!r})
+    from adamatcher_jax import AdaMatcher, tiny
+    from adamatcher_jax.training.data import SyntheticPairs, SyntheticConfig, batches, list_images
+    from adamatcher_jax.training.step import OptimConfig, make_optimizer, init_state, make_train_step, data_mesh, shard_batch, replicate
+    assert jax.device_count() == 4
+    src = SyntheticPairs(list_images({images!r}), SyntheticConfig(size=256), seed=0)
+    batch = next(batches(src, 4, num_threads=1))
+    tx = optax.sgd(1.0)  # linear update: new params = params - grad, so parameters compare gradients
+    gd, state = init_state(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), tx)
+    step = jax.jit(make_train_step(gd, tx))
+    single, m1 = step(state, batch, jax.random.key(0))              # one device (device 0)
+    mesh = data_mesh()
+    sharded, m2 = step(replicate(state, mesh), shard_batch(batch, mesh), jax.random.key(0))  # 4 devices
+    assert len(shard_batch(batch, mesh)["image0"].sharding.device_set) == 4
+    p0 = jax.tree.leaves(state.params)
+    g1 = [np.asarray(x) - np.asarray(y) for x, y in zip(p0, jax.tree.leaves(jax.device_get(single.params)))]
+    g2 = [np.asarray(x) - np.asarray(y) for x, y in zip(p0, jax.tree.leaves(jax.device_get(sharded.params)))]
+    gerr = max(float(np.max(np.abs(x - y))) for x, y in zip(g1, g2)) / max(float(np.max(np.abs(x))) for x in g1)
+    r1 = jax.tree.leaves(jax.device_get(single.rest))
+    r2 = jax.tree.leaves(jax.device_get(sharded.rest))
+    serr = max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)))) for x, y in zip(r1, r2) if np.asarray(x).dtype.kind == "f")
+    print(json.dumps({{"grad_rel_diff": gerr, "stats_abs_diff": serr, "loss": [float(m1["loss"]), float(m2["loss"])]}}))
+    """
+)
+
+
+def test_sharded_step_equals_single_device(tmp_path):
+    """4 virtual CPU devices, global batch of 4 pairs: the data-sharded step (global-batch BatchNorm)
+    gives the single-device loss, gradients (max |diff| <= 1e-3 of max |grad|; reduction order) and BatchNorm
+    statistics (<= 1e-5). Compared through a plain SGD step: after one Adam step, coordinates with
+    round-off-sized gradients would legitimately flip sign (+-lr)."""
+    script = tmp_path / "sharded.py"
+    script.write_text(SHARDED.format(repo=str(REPO), images=str(require(DATA / "natural"))))
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=1200)
+    assert p.returncode == 0, p.stderr[-3000:]
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    assert abs(r["loss"][0] - r["loss"][1]) <= 1e-5 * abs(r["loss"][0])
+    assert r["grad_rel_diff"] <= 1e-3 and r["stats_abs_diff"] <= 1e-5, r  # measured 1.8e-4 and 1.2e-7
