@@ -64,3 +64,47 @@ def draw_matches(
 def save_rgb(path, rgb: np.ndarray) -> None:
     if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
         raise OSError(f"cannot write picture: {path}")
+
+
+COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75)]
+
+
+def line_plot(series: dict, *, xlabel: str = "", ylabel: str = "", title: str = "", size=(640, 420), ylim=None) -> np.ndarray:
+    """A small dependency-free line plot: {label: (x, y)} -> RGB uint8 image (matplotlib is not a
+    dependency of the library)."""
+    W, H = size
+    left, right, top, bottom = 60, 20, 30, 50
+    img = np.full((H, W, 3), 255, np.uint8)
+    xs = np.concatenate([np.asarray(x, np.float64) for x, _ in series.values()]) if series else np.zeros(1)
+    ys = np.concatenate([np.asarray(y, np.float64) for _, y in series.values()]) if series else np.zeros(1)
+    ys = ys[np.isfinite(ys)]
+    x0, x1 = float(xs.min()), float(xs.max()) if xs.max() > xs.min() else float(xs.min()) + 1
+    y0, y1 = ylim if ylim is not None else (float(ys.min()) if len(ys) else 0.0, float(ys.max()) if len(ys) else 1.0)
+    if y1 <= y0:
+        y1 = y0 + 1
+
+    def px(x, y):
+        return int(left + (x - x0) / (x1 - x0) * (W - left - right)), int(H - bottom - (y - y0) / (y1 - y0) * (H - top - bottom))
+
+    cv2.rectangle(img, (left, top), (W - right, H - bottom), (0, 0, 0), 1)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for k in range(5):
+        yv = y0 + (y1 - y0) * k / 4
+        cv2.putText(img, f"{yv:.3g}", (4, px(x0, yv)[1] + 4), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        xv = x0 + (x1 - x0) * k / 4
+        cv2.putText(img, f"{xv:.3g}", (px(xv, y0)[0] - 12, H - bottom + 16), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    for n, (label, (x, y)) in enumerate(series.items()):
+        c = COLORS[n % len(COLORS)]
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        ok = np.isfinite(y)
+        pts = np.array([px(a, np.clip(b, y0, y1)) for a, b in zip(x[ok], y[ok])], np.int32)
+        if len(pts) > 1:
+            cv2.polylines(img, [pts], False, c, 2, cv2.LINE_AA)
+        elif len(pts) == 1:
+            cv2.circle(img, tuple(int(v) for v in pts[0]), 3, c, -1)
+        cv2.putText(img, str(label), (left + 10, top + 18 + 18 * n), font, 0.5, c, 1, cv2.LINE_AA)
+    cv2.putText(img, xlabel, (W // 2 - 4 * len(xlabel), H - 12), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, ylabel, (4, 18), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    if title:
+        cv2.putText(img, title, (W // 2 - 4 * len(title), 18), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    return img

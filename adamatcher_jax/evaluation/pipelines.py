@@ -361,25 +361,13 @@ def markdown_table(summaries: dict, keys) -> str:
 
 def plot_accuracy(summaries: dict, path, *, kind: str = "homography", max_t: float = 10.0):
     """Accuracy (fraction of pairs with error <= t) against the threshold t, one curve per method, as PNG."""
-    W, Hh, pad = 640, 420, 50
-    img = np.full((Hh, W, 3), 255, np.uint8)
-    cv2.rectangle(img, (pad, 20), (W - 20, Hh - pad), (0, 0, 0), 1)
-    colors = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189)]
+    from ..viz import line_plot, save_rgb
+
     key = "corner_error" if kind == "homography" else "pose_error"
     ts = np.linspace(0, max_t, 101)
-    for n, (label, s) in enumerate(summaries.items()):
+    series = {}
+    for label, s in summaries.items():
         e = np.array([r.get(key, np.inf) for r in s["per_pair"]], np.float64)
-        acc = [float(np.mean(e <= t)) for t in ts]
-        pts = np.array([[pad + t / max_t * (W - 20 - pad), Hh - pad - a * (Hh - pad - 20)] for t, a in zip(ts, acc)], np.int32)
-        c = colors[n % len(colors)][::-1]
-        cv2.polylines(img, [pts], False, c, 2, cv2.LINE_AA)
-        cv2.putText(img, label, (pad + 10, 40 + 20 * n), cv2.FONT_HERSHEY_SIMPLEX, 0.5, c, 1, cv2.LINE_AA)
-    for t in range(0, int(max_t) + 1, max(1, int(max_t) // 5)):
-        x = int(pad + t / max_t * (W - 20 - pad))
-        cv2.putText(img, str(t), (x - 5, Hh - pad + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    for a in (0, 0.5, 1):
-        y = int(Hh - pad - a * (Hh - pad - 20))
-        cv2.putText(img, f"{a:.1f}", (10, y + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    unit = "px (corner error)" if kind == "homography" else "deg (pose error)"
-    cv2.putText(img, f"threshold [{unit}]", (W // 2 - 90, Hh - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.imwrite(str(path), img)
+        series[label] = (ts, [float(np.mean(e <= t)) for t in ts])
+    unit = "corner error [px]" if kind == "homography" else "pose error [deg]"
+    save_rgb(path, line_plot(series, xlabel=f"threshold: {unit}", ylabel="accuracy", ylim=(0, 1)))
