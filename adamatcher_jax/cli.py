@@ -162,7 +162,7 @@ def _pairs_for(args):
     if b == "pose":
         if not args.pairs:
             raise ValueError("pose needs --pairs FILE (.json/.npz with image0, image1, K0, K1, T_0to1)")
-        return P.pose_pairs(args.pairs)
+        return [p for f in args.pairs for p in P.pose_pairs(f)]
     if b == "megadepth":
         if not args.pairs:
             raise ValueError("megadepth needs --pairs SCENE_INFO.npz [...] and --data IMAGES_ROOT")

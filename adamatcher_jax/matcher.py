@@ -105,15 +105,20 @@ _DEFAULT: dict[str, Matcher] = {}
 def match_images(
     image0, image1, *, weights: str | os.PathLike | None = None, model: AdaMatcher | None = None, resize: int | None = 832
 ) -> MatchResult:
-    """Match two images (paths or arrays). Pass `model` or `weights` (an official checkpoint or a
-    converted .npz); the compiled function is cached per weights file."""
+    """Match two images (paths or arrays) with `model`, `weights` (an official checkpoint, a converted
+    .npz or a train.py model.npz) or, by default, the bundled model; the compiled function is cached
+    per weights file."""
     if model is not None:
         return Matcher(model).match(image0, image1, resize=resize)
     if weights is None:
-        raise ValueError(
-            "no default model is bundled yet: pass weights= (an official AdaMatcher .ckpt, or a converted "
-            ".npz such as shared/reference/weights.npz) or model="
-        )
+        from .cli import DEFAULT_MODEL
+
+        if not DEFAULT_MODEL.exists():
+            raise ValueError(
+                "no default model is bundled in this installation: pass weights= (an official AdaMatcher .ckpt, "
+                "a converted .npz such as shared/reference/weights.npz, or a train.py model.npz) or model="
+            )
+        weights = DEFAULT_MODEL
     key = os.path.abspath(os.fspath(weights))
     if key not in _DEFAULT:
         _DEFAULT[key] = Matcher.from_weights(key)

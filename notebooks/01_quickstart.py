@@ -36,8 +36,17 @@ res = matcher.match(rgb0, rgb1, resize=320)
 print(f"{len(res.keypoints0)} matches, direction {res.direction}, estimated scale {res.scale:.2f}, {res.seconds:.2f} s")
 
 # %%
-pic = draw_matches(rgb0, rgb1, res.keypoints0, res.keypoints1, res.confidence,
-                   covis0=res.covisibility0, covis1=res.covisibility1, scale0=res.scale0, scale1=res.scale1)
+pic = draw_matches(
+    rgb0,
+    rgb1,
+    res.keypoints0,
+    res.keypoints1,
+    res.confidence,
+    covis0=res.covisibility0,
+    covis1=res.covisibility1,
+    scale0=res.scale0,
+    scale1=res.scale1,
+)
 show(pic, "quickstart_matches.png")
 
 # %% [markdown]

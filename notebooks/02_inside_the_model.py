@@ -32,10 +32,14 @@ matches, inter = model(p0.image, p1.image, p0.mask, p1.mask, p0.scale, p1.scale,
 # %%
 import cv2
 
+
 def heat(x, side=256):
     x = np.asarray(x, np.float32)
     x = (255 * (x - x.min()) / max(x.max() - x.min(), 1e-9)).astype(np.uint8)
-    return cv2.cvtColor(cv2.applyColorMap(cv2.resize(x, (side, side), interpolation=cv2.INTER_NEAREST), cv2.COLORMAP_VIRIDIS), cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(
+        cv2.applyColorMap(cv2.resize(x, (side, side), interpolation=cv2.INTER_NEAREST), cv2.COLORMAP_VIRIDIS), cv2.COLOR_BGR2RGB
+    )
+
 
 show(np.concatenate([heat(inter.interaction.cas0), heat(inter.interaction.cas1)], 1), "inside_covisibility.png")
 
@@ -47,14 +51,22 @@ show(np.concatenate([heat(inter.interaction.cas0), heat(inter.interaction.cas1)]
 # %%
 c = inter.coarse
 print("P1", c.scores.p1.shape, "max", float(c.scores.p1.max()), "| P0", c.scores.p0.shape)
-print(f"overlap scores s0 = {float(c.overlap0):.2f}, s1 = {float(c.overlap1):.2f}; direction {int(c.direction)}, scale {float(c.scale):.3f}")
+print(
+    f"overlap scores s0 = {float(c.overlap0):.2f}, s1 = {float(c.overlap1):.2f}; direction {int(c.direction)}, scale {float(c.scale):.3f}"
+)
 valid = np.asarray(matches.valid)
 partners = np.asarray(matches.cell0 if int(c.direction) == 1 else matches.cell1)[valid]
 counts = np.bincount(partners)
 counts = counts[counts > 0]
 print(f"{valid.sum()} matches; a refined-image cell receives up to {counts.max()} query cells (many-to-one), mean {counts.mean():.2f}")
-show(line_plot({"cells per partner": (np.arange(1, counts.max() + 1), [np.sum(counts == k) for k in range(1, counts.max() + 1)])},
-               xlabel="query cells per partner cell", ylabel="count"), "inside_many_to_one.png")
+show(
+    line_plot(
+        {"cells per partner": (np.arange(1, counts.max() + 1), [np.sum(counts == k) for k in range(1, counts.max() + 1)])},
+        xlabel="query cells per partner cell",
+        ylabel="count",
+    ),
+    "inside_many_to_one.png",
+)
 
 # %% [markdown]
 # **Scale-aligned refinement.** For the first matches: the heatmap over the (possibly upsampled)
@@ -67,7 +79,18 @@ s = inter.slots
 k = 4
 nw = R.window_size(c.scale)
 canvas = int(max(model.cfg.fine_canvas_sizes[R.canvas_index(nw, model.cfg.fine_canvas_sizes)], 5))
-_, fi = model.fine_module.intermediates(inter.features.f2_0, inter.features.f2_1, inter.interaction.y0, inter.interaction.y1,
-                                         s.cell0[:k], s.cell1[:k], p0.image.shape[1] // 8, p1.image.shape[1] // 8, c.direction, nw, canvas)
+_, fi = model.fine_module.intermediates(
+    inter.features.f2_0,
+    inter.features.f2_1,
+    inter.interaction.y0,
+    inter.interaction.y1,
+    s.cell0[:k],
+    s.cell1[:k],
+    p0.image.shape[1] // 8,
+    p1.image.shape[1] // 8,
+    c.direction,
+    nw,
+    canvas,
+)
 print("window side nW =", int(nw), "| offsets:", np.round(np.asarray(inter.fine.rel[:k]), 3).tolist())
 show(np.concatenate([heat(fi.heatmap[i, : int(nw), : int(nw)], 128) for i in range(k)], 1), "inside_heatmaps.png")

@@ -33,8 +33,18 @@ print("finished at step", summary["step"], "->", summary["weights"])
 # %%
 rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if '"loss"' in x]
 steps = [r["step"] for r in rows]
-show(line_plot({"total": (steps, [r["loss"] for r in rows]), "L_M": (steps, [r["matching"] for r in rows]),
-                "L_cas": (steps, [r["cas"] for r in rows])}, xlabel="step", ylabel="loss"), "training_curve.png")
+show(
+    line_plot(
+        {
+            "total": (steps, [r["loss"] for r in rows]),
+            "L_M": (steps, [r["matching"] for r in rows]),
+            "L_cas": (steps, [r["cas"] for r in rows]),
+        },
+        xlabel="step",
+        ylabel="loss",
+    ),
+    "training_curve.png",
+)
 assert steps == [1, 2, 3]
 
 # %% [markdown]
@@ -44,4 +54,8 @@ assert steps == [1, 2, 3]
 import adamatcher_jax as am
 
 model = am.load_official(run / "model.npz")
-print(model.cfg.block_dims, "->", am.Matcher(model).match(np.zeros((64, 64, 3), np.uint8) + 128, np.zeros((64, 64, 3), np.uint8) + 128, resize=None).keypoints0.shape)
+print(
+    model.cfg.block_dims,
+    "->",
+    am.Matcher(model).match(np.zeros((64, 64, 3), np.uint8) + 128, np.zeros((64, 64, 3), np.uint8) + 128, resize=None).keypoints0.shape,
+)

@@ -46,7 +46,10 @@ def cells_of(text: str) -> list[dict]:
 def notebook(py: Path) -> dict:
     return {
         "cells": cells_of(py.read_text()),
-        "metadata": {"kernelspec": {"display_name": "Python 3", "language": "python", "name": "python3"}, "language_info": {"name": "python"}},
+        "metadata": {
+            "kernelspec": {"display_name": "Python 3", "language": "python", "name": "python3"},
+            "language_info": {"name": "python"},
+        },
         "nbformat": 4,
         "nbformat_minor": 5,
     }
