@@ -11,7 +11,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path.cwd()))  # notebooks/_common.py when run from notebooks/
 sys.path.insert(0, str(Path.cwd() / "notebooks"))
-import cv2
 import numpy as np
 from _common import DATA, default_weights, show
 
