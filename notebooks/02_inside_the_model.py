@@ -12,7 +12,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path.cwd()))
 sys.path.insert(0, str(Path.cwd() / "notebooks"))
-import jax.numpy as jnp
 import numpy as np
 from _common import DATA, default_weights, show
 
