@@ -144,7 +144,8 @@ SHARDED = textwrap.dedent(
     gerr = max(float(np.max(np.abs(x - y))) for x, y in zip(g1, g2)) / max(float(np.max(np.abs(x))) for x in g1)
     r1 = jax.tree.leaves(jax.device_get(single.rest))
     r2 = jax.tree.leaves(jax.device_get(sharded.rest))
-    serr = max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)))) for x, y in zip(r1, r2) if np.asarray(x).dtype.kind == "f")
+    fl = [(np.asarray(x, np.float64), np.asarray(y, np.float64)) for x, y in zip(r1, r2) if np.asarray(x).dtype.kind == "f"]
+    serr = max(float(np.max(np.abs(x - y))) for x, y in fl)
     print(json.dumps({{"grad_rel_diff": gerr, "stats_abs_diff": serr, "loss": [float(m1["loss"]), float(m2["loss"])]}}))
     """
 )
