@@ -169,6 +169,12 @@ class FineModule(nnx.Module):
 
             return run
 
+        if differentiable:
+            # One static pass on the largest canvas (exact for every nW, masked). The reverse pass of
+            # a lax.switch over the canvases measured ~9x slower than this single branch on CPU
+            # (tiny preset, 307 rows at nW = 15: 3.9 s vs 0.44 s), so training does not switch.
+            rel, std = self.chunk(*args, c0, c1, w0, w1, direction, nw, canvas_sizes[-1])
+            return FineOutput(rel[:k], std[:k])
         branches = [branch(c) for c in canvas_sizes]
         idx = R.canvas_index(nw, canvas_sizes)
         rel, std = jax.lax.switch(idx, branches)

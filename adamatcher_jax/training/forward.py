@@ -10,8 +10,8 @@ Differences from inference (as the official training path):
 * a fixed number of fine rows: the predictions (randomly sub-sampled with replacement when too
   many) followed by ground-truth pads (at least 200), drawn with `jax.random`.
 
-The per-pair work after the backbone runs under `jax.lax.map`, so the data-dependent heatmap
-canvas stays a real conditional (under `vmap` every canvas would be computed).
+The per-pair work after the backbone is unrolled over the pairs of the (per-device) batch: one
+pair per device is the official setting, and the reverse pass of `lax.map` is slow on CPU.
 """
 
 from __future__ import annotations
@@ -305,5 +305,9 @@ def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: b
         diag = {"direction": out.direction, "scale": out.scale, "overlap": out.overlap, "num_proposals": out.num_proposals}
         return total, terms, diag
 
-    totals, terms, diag = jax.lax.map(jax.checkpoint(one) if remat else one, (f8_0, f2_0, f8_1, f2_1, mask0, mask1, sc0, sc1, gts, keys))
+    # Unrolled over the (small, per-device) batch: the reverse pass of lax.map / scan over the
+    # pairs measured ~14x slower on CPU (tiny preset, 2 pairs: 7.0 s vs 0.5 s for the fine stage).
+    body = jax.checkpoint(one) if remat else one
+    outs = [body(jax.tree.map(lambda x, i=i: x[i], (f8_0, f2_0, f8_1, f2_1, mask0, mask1, sc0, sc1, gts, keys))) for i in range(B)]
+    totals, terms, diag = jax.tree.map(lambda *x: jnp.stack(x), *outs)
     return jnp.mean(totals), {"terms": terms, "ground_truth": (gts.num0, gts.num1), **diag}
