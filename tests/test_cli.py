@@ -104,7 +104,7 @@ def test_wrong_architecture_weights_list_keys(tmp_path, capsys):
     from adamatcher_jax.nn.model import AdaMatcher
 
     w = tmp_path / "tiny.npz"
-    save_npz(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), w)
+    save_npz(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), w, with_config=False)  # a bare state dict, as official files
     img = str(ASSETS / "st_pauls_0.jpg")
     assert cli.main(["match", img, img, "--weights", str(w)]) == 2
     err = capsys.readouterr().err

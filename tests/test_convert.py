@@ -7,7 +7,7 @@ import pytest
 from flax import nnx
 
 from adamatcher_jax import convert
-from adamatcher_jax.config import tiny
+from adamatcher_jax.config import AdaMatcherConfig, tiny
 from adamatcher_jax.nn.model import AdaMatcher
 
 from .conftest import REFERENCE, require
@@ -79,3 +79,16 @@ def _touch(p):
 def test_ckpt_without_torch_explains(tmp_path):
     with pytest.raises(ImportError, match="needs PyTorch"):
         convert.read_state_dict(_touch(tmp_path / "model.ckpt"))
+
+
+def test_saved_config_selects_the_architecture(tmp_path):
+    model = AdaMatcher(tiny(max_matches=64), rngs=nnx.Rngs(3))
+    path = tmp_path / "tiny.npz"
+    convert.save_npz(model, path)
+    again = convert.load_official(path)  # no cfg: the file's config (a tiny network) is used
+    assert again.cfg == model.cfg
+    runtime = convert.load_official(path, AdaMatcherConfig(max_matches=128))  # runtime fields from the caller
+    assert runtime.cfg.block_dims == model.cfg.block_dims and runtime.cfg.max_matches == 128
+    a = dict(nnx.to_flat_state(nnx.state(model)))
+    for p, v in nnx.to_flat_state(nnx.state(again)):
+        np.testing.assert_array_equal(np.asarray(v.get_value()), np.asarray(a[p].get_value()))

@@ -1,0 +1,60 @@
+#!/usr/bin/env python3
+"""Tables of shared/data for OpenCV SIFT and a model: writes docs/RESULTS.md and accuracy plots.
+
+    python benchmarks/eval_shared.py [--weights W] [--resize 640] [--out eval/shared]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from adamatcher_jax.cli import DEFAULT_MODEL  # noqa: E402
+from adamatcher_jax.evaluation import pipelines as P  # noqa: E402
+
+H_KEYS = ["acc@1px", "acc@3px", "acc@5px", "auc@3px", "auc@5px", "auc@10px", "mma@1", "mma@3", "mma@5", "mean_matches"]
+P_KEYS = ["auc@5", "auc@10", "auc@20", "prec@1e-04", "prec@5e-04", "median_error", "mean_matches"]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--data", default=str(REPO.parent / "shared" / "data"))
+    ap.add_argument("--weights", default=str(DEFAULT_MODEL))
+    ap.add_argument("--resize", type=int, default=640)
+    ap.add_argument("--out", default=str(REPO / "eval" / "shared"))
+    ap.add_argument("--docs", default=str(REPO / "docs"))
+    a = ap.parse_args()
+    sets = {
+        "homography": P.homography_index(a.data),
+        "strecha": P.pose_pairs(Path(a.data) / "pose" / "strecha" / "pairs.json"),
+        "scannet_sample": P.pose_pairs(Path(a.data) / "pose" / "scannet_sample" / "pairs.json"),
+    }
+    model = P.AdaMatcherMatcher(a.weights, resize=a.resize)
+    label = f"AdaMatcher-JAX {Path(a.weights).name} @{a.resize}"
+    lines = ["# Results on shared/data (development split)", "", f"Model: `{Path(a.weights).name}` "
+             f"(config {model.cfg.block_dims}, d_model {model.cfg.d_model}), resize {a.resize} (square padded). "
+             "SIFT: OpenCV 8000 features, ratio 0.8, <= 1024 matches by descriptor distance. "
+             "Protocols: `adamatcher_jax/evaluation/metrics.py` (homography: RANSAC 3 px, mean corner error; "
+             "pose: LoFTR, 0.5 px / mean focal, prob 0.99999). Command: `python benchmarks/eval_shared.py`.", ""]
+    docs = Path(a.docs)
+    for name, pairs in sets.items():
+        res = {
+            "OpenCV SIFT": P.evaluate(pairs, P.SIFTMatcher(), Path(a.out) / f"{name}_sift", benchmark=name),
+            label: P.evaluate(pairs, model, Path(a.out) / f"{name}_model", benchmark=name),
+        }
+        kind = "homography" if name == "homography" else "pose"
+        lines += [f"## {name} ({len(pairs)} pairs)", "", P.markdown_table(res, H_KEYS if kind == "homography" else P_KEYS), ""]
+        png = docs / f"results_{name}.png"
+        P.plot_accuracy(res, png, kind=kind, max_t=10 if kind == "homography" else 20)
+        lines += [f"![accuracy vs threshold]({png.name})", ""]
+    (docs / "RESULTS.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
