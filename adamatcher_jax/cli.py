@@ -206,7 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True)
 
     def common(p):
-        p.add_argument("--weights", help="official checkpoint (.ckpt/.pth) or converted .npz")
+        p.add_argument(
+            "--weights", help="official checkpoint (.ckpt/.pth), converted .npz, or a train.py run directory (default: bundled model)"
+        )
         p.add_argument(
             "--resize",
             type=_resize,

@@ -171,11 +171,14 @@ RUNTIME_FIELDS = ("max_matches", "fine_chunk", "precision")  # may differ from t
 
 
 def load_official(path: str | os.PathLike, cfg: AdaMatcherConfig | None = None) -> AdaMatcher:
-    """Build a model from an official checkpoint or a converted / exported .npz.
+    """Build a model from an official checkpoint, a converted / exported .npz, or a train.py run
+    directory (its model.npz).
 
     Files written by `save_npz` carry their architecture config; it is used instead of `cfg`,
     except for the runtime fields of `cfg` (max_matches, fine_chunk, precision).
     """
+    if os.path.isdir(path) and os.path.isfile(os.path.join(path, "model.npz")):
+        path = os.path.join(path, "model.npz")  # a train.py run directory
     sd = read_state_dict(path)
     if CONFIG_KEY in sd:
         saved = AdaMatcherConfig.from_dict(json.loads(str(sd.pop(CONFIG_KEY))))

@@ -87,6 +87,9 @@ def test_saved_config_selects_the_architecture(tmp_path):
     convert.save_npz(model, path)
     again = convert.load_official(path)  # no cfg: the file's config (a tiny network) is used
     assert again.cfg == model.cfg
+    (tmp_path / "run").mkdir()
+    convert.save_npz(model, tmp_path / "run" / "model.npz")
+    assert convert.load_official(tmp_path / "run").cfg == model.cfg  # a train.py run directory
     runtime = convert.load_official(path, AdaMatcherConfig(max_matches=128))  # runtime fields from the caller
     assert runtime.cfg.block_dims == model.cfg.block_dims and runtime.cfg.max_matches == 128
     a = dict(nnx.to_flat_state(nnx.state(model)))
