@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Tables of shared/data for OpenCV SIFT and a model: writes docs/RESULTS.md and accuracy plots.
 
-    python benchmarks/eval_shared.py [--weights W] [--resize 640] [--out eval/shared]
+python benchmarks/eval_shared.py [--weights W] [--resize 640] [--out eval/shared]
 """
 
 from __future__ import annotations
@@ -35,11 +35,16 @@ def main() -> int:
     }
     model = P.AdaMatcherMatcher(a.weights, resize=a.resize)
     label = f"AdaMatcher-JAX {Path(a.weights).name} @{a.resize}"
-    lines = ["# Results on shared/data (development split)", "", f"Model: `{Path(a.weights).name}` "
-             f"(config {model.cfg.block_dims}, d_model {model.cfg.d_model}), resize {a.resize} (square padded). "
-             "SIFT: OpenCV 8000 features, ratio 0.8, <= 1024 matches by descriptor distance. "
-             "Protocols: `adamatcher_jax/evaluation/metrics.py` (homography: RANSAC 3 px, mean corner error; "
-             "pose: LoFTR, 0.5 px / mean focal, prob 0.99999). Command: `python benchmarks/eval_shared.py`.", ""]
+    lines = [
+        "# Results on shared/data (development split)",
+        "",
+        f"Model: `{Path(a.weights).name}` "
+        f"(config {model.cfg.block_dims}, d_model {model.cfg.d_model}), resize {a.resize} (square padded). "
+        "SIFT: OpenCV 8000 features, ratio 0.8, <= 1024 matches by descriptor distance. "
+        "Protocols: `adamatcher_jax/evaluation/metrics.py` (homography: RANSAC 3 px, mean corner error; "
+        "pose: LoFTR, 0.5 px / mean focal, prob 0.99999). Command: `python benchmarks/eval_shared.py`.",
+        "",
+    ]
     docs = Path(a.docs)
     for name, pairs in sets.items():
         res = {

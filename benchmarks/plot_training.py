@@ -24,9 +24,7 @@ def main(run: str, out: str) -> int:
     loss = np.array([train[s]["loss"] for s in steps])
     k = max(1, len(loss) // 20)
     smooth = np.convolve(loss, np.ones(k) / k, mode="valid")
-    left = line_plot(
-        {"loss": (steps, loss), f"mean of {k}": (steps[k - 1 :], smooth)}, xlabel="step", ylabel="loss", title="training loss"
-    )
+    left = line_plot({"loss": (steps, loss), f"mean of {k}": (steps[k - 1 :], smooth)}, xlabel="step", ylabel="loss", title="training loss")
     vs = np.array(sorted(val))
     right = line_plot(
         {

@@ -13,13 +13,15 @@ from pathlib import Path
 sys.path.insert(0, str(Path.cwd()))
 sys.path.insert(0, str(Path.cwd() / "notebooks"))
 import numpy as np
-from _common import DATA, default_weights, show
+from _common import DATA, FIXTURE_WEIGHTS, default_weights, show
 
 import adamatcher_jax as am
 from adamatcher_jax.evaluation.pipelines import homography_index
 from adamatcher_jax.viz import line_plot
 
-model = am.load_official(default_weights())
+# the official architecture (parity-fixture weights) when available: the bundled tiny model is
+# trained too briefly to produce many confident matches
+model = am.load_official(FIXTURE_WEIGHTS if FIXTURE_WEIGHTS.exists() else default_weights())
 pair = [p for p in homography_index(DATA) if p.id.startswith("oxford_boat/1-3")][0]
 p0 = am.io.prepare(am.io.read_image(pair.image0), 256)
 p1 = am.io.prepare(am.io.read_image(pair.image1), 256)
