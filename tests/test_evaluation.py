@@ -99,3 +99,35 @@ def test_eval_cli_with_model_writes_reports(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["matcher"]["resize"] == 320 and s["per_pair"][0]["matches"] > 0
     assert cli.main(["eval", "pose", "--data", str(tmp_path)]) == 2  # --pairs missing: one-line error
+
+
+def test_megadepth_and_scannet_readers(tmp_path):
+    cv2.imwrite(str(tmp_path / "a.jpg"), np.zeros((8, 8, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "b.jpg"), np.zeros((8, 8, 3), np.uint8))
+    K = np.array([[100.0, 0, 4], [0, 100, 4], [0, 0, 1]])
+    T0, T1 = np.eye(4), np.eye(4)
+    T1[:3, 3] = [1, 0, 0]
+    info = np.empty(1, dtype=object)
+    info[0] = ((0, 1), 0.5, None)  # LoFTR layout: ((i, j), overlap, central matches)
+    scene = tmp_path / "0001.npz"
+    np.savez(
+        scene,
+        image_paths=np.array(["a.jpg", "b.jpg"], dtype=object),
+        intrinsics=np.stack([K, K]),
+        poses=np.stack([T0, T1]),
+        pair_infos=info,
+    )
+    (p,) = P.megadepth_scene_info(scene, tmp_path)
+    np.testing.assert_allclose(p.T_0to1, T1 @ np.linalg.inv(T0))
+    assert p.image1.name == "b.jpg" and p.kind == "pose"
+    with pytest.raises(FileNotFoundError, match="image not found"):
+        P.megadepth_scene_info(scene, tmp_path / "elsewhere")
+    # ScanNet-1500: name = [scene, sub-scene, frame0, frame1], rel_pose 3x4, intrinsics per scene
+    (tmp_path / "scene0707_00" / "color").mkdir(parents=True)
+    for f in (15, 45):
+        cv2.imwrite(str(tmp_path / "scene0707_00" / "color" / f"{f}.jpg"), np.zeros((8, 8, 3), np.uint8))
+    np.savez(tmp_path / "test.npz", name=np.array([[707, 0, 15, 45]]), rel_pose=np.array([np.eye(4)[:3].reshape(-1)]))
+    np.savez(tmp_path / "intrinsics.npz", scene0707_00=K)
+    (q,) = P.scannet_test(tmp_path / "test.npz", tmp_path / "intrinsics.npz", tmp_path)
+    assert q.id == "scene0707_00/15-45" and q.T_0to1.shape == (4, 4)
+    np.testing.assert_array_equal(q.K0, K)

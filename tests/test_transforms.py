@@ -120,3 +120,19 @@ def test_refined_keypoints_carry_gradients(official_model):
     assert np.isfinite(np.asarray(gi)).all() and np.abs(np.asarray(gi)).max() > 0
     for x in jax.tree.leaves(gp):
         assert np.isfinite(np.asarray(x)).all()
+
+
+def test_one_to_one_assignment_is_mutual():
+    """The LoFTR-style ablation: every cell appears in at most one match, on both sides."""
+    import dataclasses
+
+    rng = np.random.default_rng(0)
+    img = rng.uniform(0, 1, (128, 128, 3)).astype(np.float32)
+    model = AdaMatcher(dataclasses.replace(tiny(), assignment="one_to_one", one_to_one_threshold=0.0), rngs=nnx.Rngs(0))
+    m = jax.jit(lambda a, b: model(a, b))(img, img)
+    v = np.asarray(m.valid)
+    assert v.sum() > 0 and int(m.direction) == 0
+    c0, c1 = np.asarray(m.cell0)[v], np.asarray(m.cell1)[v]
+    assert len(np.unique(c0)) == len(c0) and len(np.unique(c1)) == len(c1)
+    with pytest.raises(ValueError, match="assignment"):
+        tiny(assignment="greedy")
