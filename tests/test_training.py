@@ -164,3 +164,11 @@ def test_sharded_step_equals_single_device(tmp_path):
     r = json.loads(p.stdout.strip().splitlines()[-1])
     assert abs(r["loss"][0] - r["loss"][1]) <= 1e-5 * abs(r["loss"][0])
     assert r["grad_rel_diff"] <= 1e-3 and r["stats_abs_diff"] <= 1e-5, r  # measured 1.8e-4 and 1.2e-7
+
+
+def test_unsupported_data_kind_is_a_clear_error(tmp_path):
+    """configs/megadepth_outdoor.json documents the official recipe; its data reader is not
+    implemented, and the trainer says so instead of failing deep inside."""
+    cfg = load_config(REPO / "configs" / "megadepth_outdoor.json", ["model.preset=tiny"])
+    with pytest.raises(ValueError, match="data.kind 'megadepth' is not supported"):
+        train(cfg, tmp_path, progress=False)
