@@ -58,24 +58,12 @@ def _matcher(args):
 
 
 def _write(result, rgb0, rgb1, output, viz):
-    from .viz import draw_matches, save_rgb
+    from .viz import save_rgb
 
     if output:
         result.save(output)
     if viz:
-        pic = draw_matches(
-            rgb0,
-            rgb1,
-            result.keypoints0,
-            result.keypoints1,
-            result.confidence,
-            covis0=result.covisibility0,
-            covis1=result.covisibility1,
-            scale0=result.scale0,
-            scale1=result.scale1,
-            title=f"{len(result)} matches, scale {result.scale:.2f}",
-        )
-        save_rgb(viz, pic)
+        save_rgb(viz, result.draw(rgb0, rgb1))
 
 
 def cmd_match(args) -> int:

@@ -50,6 +50,23 @@ class MatchResult:
     def __len__(self):
         return len(self.confidence)
 
+    def draw(self, rgb0, rgb1, *, title: str | None = None):
+        """Picture of these matches on the two original RGB images (co-visible areas shaded)."""
+        from .viz import draw_matches
+
+        return draw_matches(
+            rgb0,
+            rgb1,
+            self.keypoints0,
+            self.keypoints1,
+            self.confidence,
+            covis0=self.covisibility0,
+            covis1=self.covisibility1,
+            scale0=self.scale0,
+            scale1=self.scale1,
+            title=title if title is not None else f"{len(self)} matches, scale {self.scale:.2f}",
+        )
+
     def save(self, path: str | os.PathLike) -> None:
         d = {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
         d["keypoints0"] = d["keypoints0"].astype(np.float32)

@@ -17,7 +17,6 @@ from _common import DATA, default_weights, show
 import adamatcher_jax as am
 from adamatcher_jax.evaluation import metrics as M
 from adamatcher_jax.evaluation.pipelines import homography_index
-from adamatcher_jax.viz import draw_matches
 
 weights = default_weights()
 matcher = am.Matcher.from_weights(weights)
@@ -35,17 +34,7 @@ res = matcher.match(rgb0, rgb1, resize=320)
 print(f"{len(res.keypoints0)} matches, direction {res.direction}, estimated scale {res.scale:.2f}, {res.seconds:.2f} s")
 
 # %%
-pic = draw_matches(
-    rgb0,
-    rgb1,
-    res.keypoints0,
-    res.keypoints1,
-    res.confidence,
-    covis0=res.covisibility0,
-    covis1=res.covisibility1,
-    scale0=res.scale0,
-    scale1=res.scale1,
-)
+pic = res.draw(rgb0, rgb1)
 show(pic, "quickstart_matches.png")
 
 # %% [markdown]

@@ -156,21 +156,16 @@ def pair_forward(model, f8_0, f2_0, f8_1, f2_1, mask0, mask1, gt: GroundTruth, k
     lq = max(l0, l1)
     c = gt.coarse
 
-    def dir1():
-        pr = training_proposals(scores.p1, a1, hw0, train0, m1, cfg.conf_threshold)
-        return (
-            TrainProposals(_pad_to(pr.partner, lq), _pad_to(pr.score, lq), _pad_to(pr.valid, lq, False)),
-            _pad_to(c.valid1, lq, False),
-            _pad_to(c.target1, lq),
-        )
+    def direction_rows(p, a, hw_rows, train_rows, col_mask, gt_valid, gt_target):
+        pr = training_proposals(p, a, hw_rows, train_rows, col_mask, cfg.conf_threshold)
+        props = TrainProposals(_pad_to(pr.partner, lq), _pad_to(pr.score, lq), _pad_to(pr.valid, lq, False))
+        return props, _pad_to(gt_valid, lq, False), _pad_to(gt_target, lq)
 
-    def dir0():
-        pr = training_proposals(scores.p0, a0, hw1, train1, m0, cfg.conf_threshold)
-        return (
-            TrainProposals(_pad_to(pr.partner, lq), _pad_to(pr.score, lq), _pad_to(pr.valid, lq, False)),
-            _pad_to(c.valid0, lq, False),
-            _pad_to(c.target0, lq),
-        )
+    def dir1():  # image-1 cells query image 0
+        return direction_rows(scores.p1, a1, hw0, train0, m1, c.valid1, c.target1)
+
+    def dir0():  # image-0 cells query image 1
+        return direction_rows(scores.p0, a0, hw1, train1, m0, c.valid0, c.target0)
 
     props, gt_valid, gt_target = jax.lax.cond(direction == 1, dir1, dir0)
     n_train = jnp.minimum(candidate_rows(m0_d8, m1_d8), n_rows)
