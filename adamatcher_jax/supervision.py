@@ -388,7 +388,14 @@ def homography_ground_truth(H_0to1, hw0, hw1, mask0=None, mask1=None, *, padding
                 ok0, ok1 = m0, m1
         wr0 = warp(g0, H01, full0, full1)
         wr1 = warp(g1, H10, full1, full0)
-        return _assign_level(lh0, lh1, step, step, jnp.floor(wh0 / s), jnp.floor(wh1 / s), g0, g1, wr0, wr1, ok0, ok1, None)
+        lm = _assign_level(lh0, lh1, step, step, jnp.floor(wh0 / s), jnp.floor(wh1 / s), g0, g1, wr0, wr1, ok0, ok1, None)
+        if use_masks and padding == "exclude":
+            # a point on a valid pixel can still round to a cell whose top-left pixel is invalid
+            # (within 4 px of the content edge): never make such a cell a target
+            v0 = lm.valid0 & m1[lm.target0]
+            v1 = lm.valid1 & m0[lm.target1]
+            lm = lm._replace(valid0=v0, target0=jnp.where(v0, lm.target0, 0), valid1=v1, target1=jnp.where(v1, lm.target1, 0))
+        return lm
 
     with jax.default_matmul_precision("highest"):
         fine = level(2, False)

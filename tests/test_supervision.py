@@ -96,6 +96,10 @@ def test_padded_cells_are_never_positives():
     assert m1[::8, ::8].reshape(-1)[np.asarray(c.target0)[np.asarray(c.valid0)]].all()
     assert m0[::8, ::8].reshape(-1)[np.asarray(c.target1)[np.asarray(c.valid1)]].all()
     assert not np.asarray(gt.covis0)[~m0[::8, ::8]].any()
+    # also under a sub-cell shift, where points on valid pixels round into a padded cell
+    shifted = homography_ground_truth(np.array([[1.0, 0, 0], [0, 1.0, 5.0], [0, 0, 1]]), (S, S), (S, S), m0, m1)
+    t0, v0 = np.asarray(shifted.coarse.target0), np.asarray(shifted.coarse.valid0)
+    assert v0.sum() > 50 and m1[::8, ::8].reshape(-1)[t0[v0]].all()
     # depth version: padded cells (grid points set to pixel 0) get no ground truth by default...
     K, T, depth0, depth1, _ = _plane_scene()
     d8 = np.ones((S // 8, S // 8), bool)

@@ -41,6 +41,17 @@ DEFAULTS = {
         "val_images": None,
         "val_pairs": 8,
         "val_seed": 12345,
+        # megadepth / scannet (LoFTR layouts; see training/datasets.py); `size` = longest side
+        "root": None,
+        "scene_info": None,
+        "scene_list": None,
+        "depth_pad": 2000,
+        "min_overlap": None,
+        "samples_per_scene": 100,
+        "index": None,
+        "intrinsics": None,
+        "image_size": None,
+        "val": None,
     },
     "train": {
         "steps": 1000,
@@ -113,10 +124,59 @@ def model_config(cfg: dict):
     return PRESETS[m["preset"]](**{k: tuple(v) if isinstance(v, list) else v for k, v in m["overrides"].items()})
 
 
+DATA_KINDS = ("synthetic", "megadepth", "scannet")
+
+
+def _real_data(d: dict, validation: bool):
+    """MegaDepth / ScanNet source of the config (`data.val` overrides keys for validation)."""
+    from .datasets import MegaDepthPairs, ScanNetPairs, scene_list
+
+    if validation:
+        if not d.get("val"):
+            raise KeyError(f"data.kind {d['kind']!r} validation needs data.val (e.g. {{'scene_info': ...}}) or train.val_every=0")
+        d = {**d, **d["val"]}
+    root = d.get("root")
+    if not root:
+        raise KeyError(f"data.kind {d['kind']!r} needs data.root (the dataset folder)")
+    seed = d["val_seed"] if validation else d["seed"]
+    length = d["val_pairs"] if validation else 10**9
+    per = None if validation else d["samples_per_scene"]
+    if d["kind"] == "megadepth":
+        if not d.get("scene_info"):
+            raise KeyError("data.kind 'megadepth' needs data.scene_info (a scene-info .npz, a folder of them, or a list)")
+        files = scene_list(d["scene_list"], d["scene_info"]) if d.get("scene_list") else d["scene_info"]
+        return MegaDepthPairs(
+            root,
+            files,
+            resize=d["size"],
+            depth_pad=d["depth_pad"],
+            min_overlap=0.0 if d["min_overlap"] is None else d["min_overlap"],
+            samples_per_scene=per,
+            seed=seed,
+            length=length,
+        )
+    for k in ("index", "intrinsics"):
+        if not d.get(k):
+            raise KeyError(f"data.kind 'scannet' needs data.{k}")
+    size = d.get("image_size") or [640, 480]
+    return ScanNetPairs(
+        root,
+        d["index"],
+        d["intrinsics"],
+        size=tuple(size),
+        min_overlap=0.4 if d["min_overlap"] is None else d["min_overlap"],
+        samples_per_scene=per,
+        seed=seed,
+        length=length,
+    )
+
+
 def build_data(cfg: dict, *, validation: bool = False):
     d = cfg["data"]
+    if d["kind"] not in DATA_KINDS:
+        raise ValueError(f"data.kind {d['kind']!r} is not supported by this trainer (supported: {', '.join(map(repr, DATA_KINDS))})")
     if d["kind"] != "synthetic":
-        raise ValueError(f"data.kind {d['kind']!r} is not supported by this trainer (supported: 'synthetic')")
+        return _real_data(d, validation)
     syn = SyntheticConfig(size=d["size"], max_zoom=d["max_zoom"], max_rotation=d["max_rotation"], max_perspective=d["max_perspective"])
     if validation:
         folders = d["val_images"] or d["images"]
@@ -124,37 +184,50 @@ def build_data(cfg: dict, *, validation: bool = False):
     return SyntheticPairs(list_images(d["images"]), syn, seed=d["seed"])
 
 
+def _corner_error(k0, k1, H, side):
+    if len(k0) < 4:
+        return np.inf
+    Hest, _ = cv2.findHomography(k0, k1, cv2.RANSAC, 3.0)
+    if Hest is None:
+        return np.inf
+    c = np.array([[[0, 0], [side - 1, 0], [side - 1, side - 1], [0, side - 1]]], np.float64)
+    return float(np.mean(np.linalg.norm(cv2.perspectiveTransform(c, Hest) - cv2.perspectiveTransform(c, H), axis=-1)))
+
+
 def validate(graphdef, state, pairs, max_matches: int = 512) -> dict:
-    """Eval-mode matching on held-out synthetic pairs: match precision (reprojection < 3 px under
-    the true homography), homography corner accuracy at 3 px (RANSAC 3 px) and #matches."""
+    """Eval-mode matching on held-out pairs and #matches. Homography pairs: match precision
+    (reprojection < 3 px under the true homography) and corner accuracy at 3 / 5 px (RANSAC 3 px).
+    Depth + pose pairs: precision (squared symmetric epipolar distance < 1e-4, official) and
+    the pose AUC@5/10/20 (LoFTR protocol)."""
+    from ..api import functional
+    from ..evaluation import metrics as M
+
     model = nnx.merge(graphdef, state.params, state.rest)
     model.eval()
-    from ..api import functional
-
     apply, variables = functional(model)
     fn = jax.jit(apply)
     precs, errs, nums = [], [], []
     for i in range(len(pairs)):
         p = pairs[i]
-        out = jax.device_get(fn(variables, p["image0"], p["image1"], None, None, None, None))
+        pose = "K0" in p
+        args = (p.get("mask0"), p.get("mask1"), p.get("scale0"), p.get("scale1")) if pose else (None,) * 4
+        out = jax.device_get(fn(variables, p["image0"], p["image1"], *args))
         v = np.asarray(out.valid)
-        k0, k1 = np.asarray(out.keypoints0)[v], np.asarray(out.keypoints1)[v]
+        k0, k1 = np.asarray(out.keypoints0, np.float64)[v], np.asarray(out.keypoints1, np.float64)[v]
         nums.append(int(v.sum()))
+        if pose:
+            T = np.asarray(p["T_0to1"], np.float64)
+            K0, K1 = np.asarray(p["K0"], np.float64), np.asarray(p["K1"], np.float64)
+            precs.append(M.epipolar_precision(k0, k1, T, K0, K1, thresholds=(1e-4,))["prec@1e-04"])
+            errs.append(M.pose_error(k0, k1, K0, K1, T) if len(k0) >= 5 else np.inf)
+            continue
         H = p["H_0to1"].astype(np.float64)
-        if len(k0):
-            proj = cv2.perspectiveTransform(k0[None].astype(np.float64), H)[0]
-            precs.append(float(np.mean(np.linalg.norm(proj - k1, axis=1) < 3.0)))
-        else:
-            precs.append(0.0)
-        err = np.inf
-        if len(k0) >= 4:
-            Hest, _ = cv2.findHomography(k0, k1, cv2.RANSAC, 3.0)
-            if Hest is not None:
-                s = p["image0"].shape[0]
-                c = np.array([[[0, 0], [s - 1, 0], [s - 1, s - 1], [0, s - 1]]], np.float64)
-                err = float(np.mean(np.linalg.norm(cv2.perspectiveTransform(c, Hest) - cv2.perspectiveTransform(c, H), axis=-1)))
-        errs.append(err)
+        precs.append(float(np.mean(np.linalg.norm(cv2.perspectiveTransform(k0[None], H)[0] - k1, axis=1) < 3.0)) if len(k0) else 0.0)
+        errs.append(_corner_error(k0, k1, H, p["image0"].shape[0]))
     errs = np.asarray(errs)
+    if "K0" in pairs[0]:
+        auc = {f"pose_{k}": v for k, v in M.error_auc(errs).items()}
+        return {"precision@1e-4": float(np.mean(precs)), **auc, "matches": float(np.mean(nums))}
     return {
         "precision@3px": float(np.mean(precs)),
         "homography_acc@3px": float(np.mean(errs <= 3)),
