@@ -30,7 +30,7 @@ def main(argv=None) -> int:
             print(json.dumps(cfg, indent=2, sort_keys=True))
             return 0
         summary = train(cfg, args.out, progress=not args.no_progress, stop_after=args.stop_after)
-    except (FileNotFoundError, KeyError, ValueError, TrainCheckpointError) as e:
+    except (FileNotFoundError, ImportError, KeyError, ValueError, TrainCheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(json.dumps(summary, indent=2))

@@ -54,6 +54,8 @@ def _matcher(args):
     cfg = AdaMatcherConfig()
     if args.max_matches:
         cfg = replace(cfg, max_matches=args.max_matches)
+    if args.bf16:
+        cfg = replace(cfg, compute_dtype="bfloat16")
     return Matcher.from_weights(weights, cfg)
 
 
@@ -170,7 +172,12 @@ def cmd_eval(args) -> int:
     else:
         weights = args.weights or _default_weights()
         matcher = P.AdaMatcherMatcher(
-            weights, resize=args.resize, square=args.square, max_matches=args.max_matches or 4096, assignment=args.assignment
+            weights,
+            resize=args.resize,
+            square=args.square,
+            max_matches=args.max_matches or 4096,
+            assignment=args.assignment,
+            compute_dtype="bfloat16" if args.bf16 else "float32",
         )
         label = f"AdaMatcher-JAX ({matcher.settings['weights']})"
     out = args.out or f"eval/{args.benchmark}_{'sift' if args.sift else 'adamatcher'}"
@@ -204,6 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
             help="longest side (floored to /32, padded to a square; default 832) or 'none' (pad only)",
         )
         p.add_argument("--max-matches", type=int, default=None, help="match slots (default 4096)")
+        p.add_argument("--bf16", action="store_true", help="compute in bfloat16 (fast on GPU/TPU; float32 is the parity path)")
         p.add_argument(
             "--no-square",
             dest="square",

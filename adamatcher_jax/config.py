@@ -48,6 +48,10 @@ class AdaMatcherConfig:
     fine_chunk: int = 512  # matches refined per step of the inference loop (only chunks holding
     # valid matches are computed); the differentiable path refines every slot at once.
     precision: str = "highest"  # jax.default_matmul_precision for every matmul/conv (parity needs f32)
+    # "float32" (parity) or "bfloat16": convolutions, linear layers and norms compute in bf16
+    # (parameters and BatchNorm statistics stay float32); similarities, softmaxes, the co-visibility
+    # sigmoid, GroupNorm statistics, the heatmap expectation and the losses stay float32
+    compute_dtype: str = "float32"
 
     def __post_init__(self):
         if self.d_model != self.block_dims[2]:
@@ -65,6 +69,8 @@ class AdaMatcherConfig:
             raise ValueError(f"fine_canvas_sizes must reach floor(5*max_scale) = {int(5 * self.max_scale)}, got {sizes}")
         if self.assignment not in ("adaptive", "one_to_one"):
             raise ValueError(f"assignment must be 'adaptive' or 'one_to_one', got {self.assignment!r}")
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
         if self.max_matches < 1 or self.fine_chunk < 1:
             raise ValueError("max_matches and fine_chunk must be positive")
 

@@ -167,7 +167,7 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
 
 
 CONFIG_KEY = "__adamatcher_config__"
-RUNTIME_FIELDS = ("max_matches", "fine_chunk", "precision")  # may differ from the saved config
+RUNTIME_FIELDS = ("max_matches", "fine_chunk", "precision", "compute_dtype")  # may differ from the saved config
 
 
 def load_official(path: str | os.PathLike, cfg: AdaMatcherConfig | None = None) -> AdaMatcher:

@@ -143,3 +143,15 @@ def test_matcher_array_input_errors(weights):
         m.match(np.full((64, 64, 3), np.nan, np.float32), np.zeros((64, 64, 3), np.float32))
     with pytest.raises(ValueError, match="RGB array"):
         m.match(np.zeros((64, 64, 4), np.uint8), np.zeros((64, 64, 3), np.uint8))
+
+
+@pytest.mark.slow
+def test_match_bf16_with_bundled_model(tmp_path):
+    if not cli.DEFAULT_MODEL.exists():
+        pytest.skip("no bundled default model in this checkout")
+    out = tmp_path / "m.npz"
+    args = ["match", str(ASSETS / "st_pauls_0.jpg"), str(ASSETS / "st_pauls_1.jpg"), "--resize", "256", "--bf16"]
+    rc = cli.main(args + ["--output", str(out)])
+    assert rc == 0
+    z = np.load(out)
+    assert z["keypoints0"].dtype == np.float32 and np.isfinite(z["keypoints0"]).all()

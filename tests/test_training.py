@@ -74,6 +74,20 @@ def test_resume_is_exact(runs):
     assert [r["loss"] for r in la] == [r["loss"] for r in lb]
 
 
+def test_tensorboard_scalars_follow_metrics(runs):
+    """With tensorboard installed (the dev extra), the run writes the logged metrics as scalars."""
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    cfg, a, _ = runs
+    ea = EventAccumulator(str(a / "tensorboard"))
+    ea.Reload()
+    rows = [json.loads(x) for x in (a / "metrics.jsonl").read_text().splitlines()]
+    got = [(e.step, e.value) for e in ea.Scalars("train/loss")]
+    assert got == [(r["step"], pytest.approx(r["loss"], rel=1e-6)) for r in rows if "loss" in r]
+    assert "train/grad_norm" in ea.Tags()["scalars"]
+
+
 def test_gradient_finite_nonzero_and_steps_lower_the_loss(runs):
     """The issue-3 check: on ONE synthetic pair, the total loss has finite, non-zero gradients and a
     few AdamW steps lower it."""
@@ -146,13 +160,31 @@ SHARDED = textwrap.dedent(
     r2 = jax.tree.leaves(jax.device_get(sharded.rest))
     fl = [(np.asarray(x, np.float64), np.asarray(y, np.float64)) for x, y in zip(r1, r2) if np.asarray(x).dtype.kind == "f"]
     serr = max(float(np.max(np.abs(x - y))) for x, y in fl)
-    print(json.dumps({{"grad_rel_diff": gerr, "stats_abs_diff": serr, "loss": [float(m1["loss"]), float(m2["loss"])]}}))
+    # the same step under shard_map with an axis name: 1 pair per device, gradients / metrics /
+    # BatchNorm statistics averaged over the axis, per-pair random draws by global pair index
+    from jax.sharding import PartitionSpec as P
+    smap = getattr(jax, "shard_map", None)
+    if smap is None:
+        from jax.experimental.shard_map import shard_map as smap
+    import inspect
+    params = inspect.signature(smap).parameters
+    kw = {{"check_vma": False}} if "check_vma" in params else ({{"check_rep": False}} if "check_rep" in params else {{}})
+    mapped = jax.jit(smap(make_train_step(gd, tx, axis_name="data"), mesh=mesh, in_specs=(P(), P("data"), P()), out_specs=(P(), P()), **kw))
+    smapped, m3 = mapped(replicate(state, mesh), shard_batch(batch, mesh), jax.random.key(0))
+    g3 = [np.asarray(x) - np.asarray(y) for x, y in zip(p0, jax.tree.leaves(jax.device_get(smapped.params)))]
+    gerr3 = max(float(np.max(np.abs(x - y))) for x, y in zip(g1, g3)) / max(float(np.max(np.abs(x))) for x in g1)
+    r3 = jax.tree.leaves(jax.device_get(smapped.rest))
+    fl3 = [(np.asarray(x, np.float64), np.asarray(y, np.float64)) for x, y in zip(r1, r3) if np.asarray(x).dtype.kind == "f"]
+    serr3 = max(float(np.max(np.abs(x - y))) for x, y in fl3)
+    print(json.dumps({{"grad_rel_diff": gerr, "stats_abs_diff": serr, "loss": [float(m1["loss"]), float(m2["loss"]), float(m3["loss"])],
+                      "smap_grad_rel_diff": gerr3, "smap_stats_abs_diff": serr3}}))
     """
 )
 
 
 def test_sharded_step_equals_single_device(tmp_path):
-    """4 virtual CPU devices, global batch of 4 pairs: the data-sharded step (global-batch BatchNorm)
+    """4 virtual CPU devices, global batch of 4 pairs: the data-sharded step (jit over a mesh, and
+    shard_map with an axis name; global-batch BatchNorm)
     gives the single-device loss, gradients (max |diff| <= 1e-3 of max |grad|; reduction order) and BatchNorm
     statistics (<= 1e-5). Compared through a plain SGD step: after one Adam step, coordinates with
     round-off-sized gradients would legitimately flip sign (+-lr)."""
@@ -164,11 +196,18 @@ def test_sharded_step_equals_single_device(tmp_path):
     r = json.loads(p.stdout.strip().splitlines()[-1])
     assert abs(r["loss"][0] - r["loss"][1]) <= 1e-5 * abs(r["loss"][0])
     assert r["grad_rel_diff"] <= 1e-3 and r["stats_abs_diff"] <= 1e-5, r  # measured 1.8e-4 and 1.2e-7
+    # shard_map with axis_name="data": the same tolerances
+    assert abs(r["loss"][0] - r["loss"][2]) <= 1e-5 * abs(r["loss"][0]), r
+    assert r["smap_grad_rel_diff"] <= 1e-3 and r["smap_stats_abs_diff"] <= 1e-5, r
 
 
 def test_unsupported_data_kind_is_a_clear_error(tmp_path):
-    """configs/megadepth_outdoor.json documents the official recipe; its data reader is not
-    implemented, and the trainer says so instead of failing deep inside."""
-    cfg = load_config(REPO / "configs" / "megadepth_outdoor.json", ["model.preset=tiny"])
-    with pytest.raises(ValueError, match="data.kind 'megadepth' is not supported"):
+    """An unknown data kind and the shipped real-data recipes without their data fail with a
+    message naming the problem, not deep inside."""
+    cfg = load_config(REPO / "configs" / "megadepth_outdoor.json", ["model.preset=tiny", "data.kind=yfcc"])
+    with pytest.raises(ValueError, match="data.kind 'yfcc' is not supported"):
         train(cfg, tmp_path, progress=False)
+    for name, what in (("megadepth_outdoor", "MegaDepth root not found"), ("scannet_indoor", "ScanNet root not found")):
+        cfg = load_config(REPO / "configs" / f"{name}.json", ["model.preset=tiny", f"data.root={tmp_path / 'nope'}"])
+        with pytest.raises(FileNotFoundError, match=what):
+            train(cfg, tmp_path / name, progress=False)

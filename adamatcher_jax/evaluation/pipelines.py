@@ -224,14 +224,23 @@ class SIFTMatcher:
 class AdaMatcherMatcher:
     """Our model behind the same interface (keypoints in original pixels)."""
 
-    def __init__(self, weights, resize: int | None = 832, square: bool = True, max_matches: int = 4096, assignment: str = "adaptive"):
+    def __init__(
+        self,
+        weights,
+        resize: int | None = 832,
+        square: bool = True,
+        max_matches: int = 4096,
+        assignment: str = "adaptive",
+        compute_dtype: str = "float32",
+    ):
         from dataclasses import replace
 
+        from ..config import AdaMatcherConfig
         from ..convert import load_official
         from ..matcher import Matcher
 
-        model = load_official(weights)
-        model.cfg = replace(model.cfg, max_matches=max_matches, assignment=assignment)
+        model = load_official(weights, AdaMatcherConfig(max_matches=max_matches, compute_dtype=compute_dtype))
+        model.cfg = replace(model.cfg, assignment=assignment)
         self.weights = str(weights)
         self.resize, self.square, self.assignment = resize, square, assignment
         self.cfg = model.cfg

@@ -76,6 +76,7 @@ class CoarseResult(NamedTuple):
 def coarse_scores(y0, y1, temperature: float) -> CoarseScores:
     """Similarity <y0/sqrt(C), y1/sqrt(C)> / temperature and both softmaxes (no masking, as official)."""
     c = y0.shape[-1]
+    y0, y1 = y0.astype(jnp.float32), y1.astype(jnp.float32)  # float32 even under bf16 compute
     norm = jnp.float32(c**0.5)
     sim = jnp.einsum("ic,jc->ij", y0 / norm, y1 / norm) * jnp.float32(1.0 / temperature)
     p1 = jax.nn.softmax(sim, axis=0)

@@ -96,7 +96,7 @@ def heatmap_expectation(head, other, query_centre, nw, canvas: int):
     sim = aligned * att[..., None]
     valid1 = jnp.arange(canvas) < nw
     mask = valid1[:, None] & valid1[None, :]
-    logits = head(sim, mask)
+    logits = head(sim, mask).astype(jnp.float32)
     logits = jnp.where(mask, logits, -jnp.inf)
     heat = jax.nn.softmax(logits.reshape(k, -1), axis=-1).reshape(k, canvas, canvas)
     g = jnp.where(valid1, spatial_grid(nw, canvas), 0.0)

@@ -96,5 +96,5 @@ class FeatureInteraction(nnx.Module):
         x = x_mid.reshape(h, w, -1)
         m = mask.reshape(h, w).astype(x.dtype)
         attn = jax.nn.sigmoid(jnp.einsum("qc,hwc->qhw", hs, x)[0]) * m
-        logit = self.cas_module(x * attn[..., None] + x)
-        return jax.nn.sigmoid(logit) * m, logit, attn
+        logit = self.cas_module(x * attn[..., None] + x).astype(jnp.float32)
+        return jax.nn.sigmoid(logit) * m.astype(jnp.float32), logit, attn

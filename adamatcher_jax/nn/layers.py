@@ -6,28 +6,46 @@ Flax defaults differ from PyTorch in ways that matter for parity: LayerNorm eps 
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+
+# Compute dtype of the layers built inside `compute_dtype(...)` (None: float32 everywhere, the
+# parity path). Parameters and BatchNorm statistics stay float32 either way (flax `param_dtype`);
+# the layers cast inputs and weights to the compute dtype.
+_COMPUTE = contextvars.ContextVar("adamatcher_compute_dtype", default=None)
+
+
+@contextlib.contextmanager
+def compute_dtype(dtype):
+    """Layers constructed in this block compute in `dtype` (e.g. jnp.bfloat16; None = float32)."""
+    token = _COMPUTE.set(dtype)
+    try:
+        yield
+    finally:
+        _COMPUTE.reset(token)
 
 
 def conv(cin: int, cout: int, k: int, stride: int = 1, *, bias: bool = False, rngs: nnx.Rngs) -> nnx.Conv:
     """PyTorch-style Conv2d (symmetric zero padding k//2) on NHWC tensors."""
     p = k // 2
-    return nnx.Conv(cin, cout, (k, k), strides=stride, padding=((p, p), (p, p)), use_bias=bias, rngs=rngs)
+    return nnx.Conv(cin, cout, (k, k), strides=stride, padding=((p, p), (p, p)), use_bias=bias, dtype=_COMPUTE.get(), rngs=rngs)
 
 
 def linear(cin: int, cout: int, *, bias: bool = False, rngs: nnx.Rngs) -> nnx.Linear:
-    return nnx.Linear(cin, cout, use_bias=bias, rngs=rngs)
+    return nnx.Linear(cin, cout, use_bias=bias, dtype=_COMPUTE.get(), rngs=rngs)
 
 
 def layer_norm(d: int, *, rngs: nnx.Rngs) -> nnx.LayerNorm:
-    return nnx.LayerNorm(d, epsilon=1e-5, use_fast_variance=False, rngs=rngs)
+    return nnx.LayerNorm(d, epsilon=1e-5, use_fast_variance=False, dtype=_COMPUTE.get(), rngs=rngs)
 
 
 def batch_norm(d: int, *, rngs: nnx.Rngs) -> nnx.BatchNorm:
     # PyTorch momentum 0.1 on the new statistic == flax momentum 0.9 on the old one.
-    return nnx.BatchNorm(d, use_running_average=True, momentum=0.9, epsilon=1e-5, use_fast_variance=False, rngs=rngs)
+    return nnx.BatchNorm(d, use_running_average=True, momentum=0.9, epsilon=1e-5, use_fast_variance=False, dtype=_COMPUTE.get(), rngs=rngs)
 
 
 class GroupNorm(nnx.Module):
@@ -49,6 +67,8 @@ def group_norm(x, scale, bias, num_groups: int, mask=None, eps: float = 1e-5):
     one-pass formula loses precision).
     """
     *lead, h, w, c = x.shape
+    out_dtype = x.dtype
+    x = x.astype(jnp.promote_types(x.dtype, jnp.float32))  # statistics in float32 (bf16 compute)
     g = x.reshape(*lead, h, w, num_groups, c // num_groups)
     if mask is None:
         m = jnp.ones((h, w), x.dtype)
@@ -61,7 +81,7 @@ def group_norm(x, scale, bias, num_groups: int, mask=None, eps: float = 1e-5):
     d = (g - mean) * m
     var = jnp.sum(d * d, axis=axes, keepdims=True) / n
     y = (g - mean) * (1.0 / jnp.sqrt(var + eps))
-    return y.reshape(x.shape) * scale + bias
+    return (y.reshape(x.shape) * scale + bias).astype(out_dtype)
 
 
 def _align_corners_taps(n_in: int, n_out: int):

@@ -18,6 +18,7 @@ from ..types import Features, Intermediates, Matches
 from .backbone import ResNetFPN
 from .fine import FineModule
 from .interaction import FeatureInteraction
+from .layers import compute_dtype
 
 DF = 32  # image sides must be multiples of the 1/32 patch size
 
@@ -48,9 +49,10 @@ class AdaMatcher(nnx.Module):
         cfg = cfg or AdaMatcherConfig()
         rngs = rngs or nnx.Rngs(0)
         self.cfg = cfg
-        self.backbone = ResNetFPN(cfg.initial_dim, cfg.block_dims, rngs=rngs)
-        self.feature_interaction = FeatureInteraction(cfg.d_model, cfg.nhead, cfg.num_decoder_layers, rngs=rngs)
-        self.fine_module = FineModule(cfg.d_model, cfg.d_fine, cfg.nhead, cfg.fine_groups, rngs=rngs)
+        with compute_dtype(None if cfg.compute_dtype == "float32" else jnp.dtype(cfg.compute_dtype)):
+            self.backbone = ResNetFPN(cfg.initial_dim, cfg.block_dims, rngs=rngs)
+            self.feature_interaction = FeatureInteraction(cfg.d_model, cfg.nhead, cfg.num_decoder_layers, rngs=rngs)
+            self.fine_module = FineModule(cfg.d_model, cfg.d_fine, cfg.nhead, cfg.fine_groups, rngs=rngs)
 
     # ---------------------------------------------------------------- stages
     def features(self, image0, image1) -> Features:

@@ -257,7 +257,7 @@ def check_batch(batch: dict):
             raise ValueError(f"batch['{k}'] must have shape {shape}, got {tuple(batch[k].shape)}")
 
 
-def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: bool = False):
+def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: bool = False, pair_offset=0):
     """Mean official loss over the pairs of `batch` in training mode, and per-pair diagnostics.
 
     model: `AdaMatcher` in training mode (`model.train()`: BatchNorm batch statistics are used
@@ -267,6 +267,9 @@ def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: b
     only) or depth0/depth1/K0/K1/T_0to1 (+ T_1to0, size0/size1) per pair.
     Returns (loss, aux) with aux['terms'] (each [B]) and aux['direction'], aux['scale'], ...
     remat: recompute the backbone and the per-pair stages in the backward pass (less memory).
+    pair_offset: global index of this batch's first pair. Pair i draws its random numbers from
+    fold_in(key, pair_offset + i), so a batch split over devices (shard_map / pmap) draws exactly
+    what the whole batch draws on one device.
     Matmul precision: call under `jax.default_matmul_precision(model.cfg.precision)` (the training
     step does); setting it here would put NNX's BatchNorm update in another trace context.
     """
@@ -289,7 +292,7 @@ def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: b
     else:
         f8_0, f2_0 = backbone(model.backbone, im0)
         f8_1, f2_1 = backbone(model.backbone, im1)
-    keys = jax.random.split(key, B)
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(pair_offset + jnp.arange(B))
 
     def one(xs):
         a, b_, c_, d, m0, m1, s0, s1, gt, k = xs

@@ -25,6 +25,7 @@ from ..nn.model import AdaMatcher
 from .checkpoint import Checkpointer
 from .data import SyntheticConfig, SyntheticPairs, batches, list_images
 from .step import OptimConfig, data_mesh, init_state, make_optimizer, make_train_step, replicate, shard_batch
+from .tensorboard import open_writer
 
 DEFAULTS = {
     "model": {"preset": "tiny", "overrides": {}, "init": None},
@@ -65,6 +66,7 @@ DEFAULTS = {
         "remat": False,
         "padding": "exclude",
         "data_parallel": "auto",
+        "tensorboard": "auto",  # event files in RUN/tensorboard when the package is installed
     },
 }
 
@@ -288,6 +290,7 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
     end = t["steps"] if stop_after is None else min(t["steps"], start + stop_after)
     bar = Progress(t["steps"], start) if progress else None
     metrics_path = out / "metrics.jsonl"
+    tb = open_writer(t["tensorboard"], out / "tensorboard", log=log)
     last = {}
     t_last = time.time()
     with metrics_path.open("a") as mf:
@@ -305,6 +308,9 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
                 mf.write(json.dumps(rec) + "\n")
                 mf.flush()
                 last = rec
+                if tb:
+                    tb.scalars(step, {k: v for k, v in rec.items() if k not in ("step", "time")}, prefix="train/")
+                    tb.flush()
                 if bar:
                     bar.update(step, m["loss"], rec["pairs_per_s"])
                 if not np.isfinite(m["loss"]):
@@ -315,9 +321,14 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
                 v = validate(graphdef, jax.device_get(state), val_pairs)
                 mf.write(json.dumps({"step": step, "val": v, "time": time.time()}) + "\n")
                 mf.flush()
+                if tb:
+                    tb.scalars(step, v, prefix="val/")
+                    tb.flush()
                 log(f"\nstep {step} validation: " + ", ".join(f"{k} {x:.3f}" for k, x in v.items()))
     if bar:
         sys.stderr.write("\n")
+    if tb:
+        tb.close()
     final = nnx.merge(graphdef, *jax.device_get((state.params, state.rest)))
     final.eval()
     save_npz(final, out / "model.npz")

@@ -81,6 +81,13 @@ def init_state(model, tx) -> tuple[nnx.GraphDef, TrainState]:
     return graphdef, TrainState(params, rest, tx.init(params), jnp.zeros((), jnp.int32))
 
 
+def _set_bn_axis(model, axis_name):
+    """Average BatchNorm batch statistics over `axis_name` (None: local statistics)."""
+    for _, m in nnx.iter_graph(model):
+        if isinstance(m, nnx.BatchNorm):
+            m.axis_name = axis_name
+
+
 def make_train_step(
     graphdef, tx, *, precision: str = "highest", axis_name: str | None = None, padding: str = "exclude", remat: bool = False
 ):
@@ -89,19 +96,20 @@ def make_train_step(
 
     def step(state: TrainState, batch, key):
         model = nnx.merge(graphdef, state.params, state.rest)
-        if axis_name is not None:
-            model.set_attributes(axis_name=axis_name, raise_if_not_found=False)
+        if axis_name is not None:  # BatchNorm only: LayerNorm's axis_name would mix tokens across devices
+            _set_bn_axis(model, axis_name)
         k = jax.random.fold_in(key, state.step)
-        if axis_name is not None:
-            k = jax.random.fold_in(k, jax.lax.axis_index(axis_name))
+        # pairs draw random numbers by global index: a device holding pairs [o, o + b) of the
+        # global batch draws what one device holding the whole batch draws for them
+        offset = 0 if axis_name is None else jax.lax.axis_index(axis_name) * batch["image0"].shape[0]
 
         def loss_fn(m):
-            return training_loss(m, batch, k, padding=padding, remat=remat)
+            return training_loss(m, batch, k, padding=padding, remat=remat, pair_offset=offset)
 
         with jax.default_matmul_precision(precision):
             (loss, aux), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
         if axis_name is not None:
-            model.set_attributes(axis_name=None, raise_if_not_found=False)
+            _set_bn_axis(model, None)
             grads = jax.lax.pmean(grads, axis_name)
             loss = jax.lax.pmean(loss, axis_name)
         _, _, rest = nnx.split(model, nnx.Param, ...)
