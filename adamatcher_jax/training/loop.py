@@ -146,6 +146,8 @@ def _real_data(d: dict, validation: bool):
     if d["kind"] == "megadepth":
         if not d.get("scene_info"):
             raise KeyError("data.kind 'megadepth' needs data.scene_info (a scene-info .npz, a folder of them, or a list)")
+        if not Path(root).exists():  # before the scene list, whose paths are usually next to it
+            raise FileNotFoundError(f"MegaDepth root not found: {root}")
         files = scene_list(d["scene_list"], d["scene_info"]) if d.get("scene_list") else d["scene_info"]
         return MegaDepthPairs(
             root,
