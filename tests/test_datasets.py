@@ -140,6 +140,18 @@ def test_megadepth_draw_is_deterministic_and_balanced(megadepth):
     np.testing.assert_array_equal(a[7]["index"], b[7]["index"])
     np.testing.assert_array_equal(a[7]["image1"], b[7]["image1"])
     assert {tuple(a[i]["index"]) for i in range(5)} == {(0, 0, 1)}
+    # the draw is a pure function of (seed, index), also from many reader threads and after pickling
+    import pickle
+    from concurrent.futures import ThreadPoolExecutor
+
+    draw = MegaDepthPairs(root, info, resize=64, depth_pad=256, samples_per_scene=None).draw
+    draw.counts, draw.epoch_len = [7, 3], 10  # two scenes' worth of pairs (indices only)
+    want = [draw(i) for i in range(60)]
+    fresh = pickle.loads(pickle.dumps(draw))
+    with ThreadPoolExecutor(8) as ex:
+        got = list(ex.map(fresh, [i for i in reversed(range(60))]))
+    assert got[::-1] == want
+    assert sorted(want[:10]) == [(0, k) for k in range(7)] + [(1, k) for k in range(3)]  # every pair once per epoch
 
 
 def test_megadepth_errors(megadepth, tmp_path):

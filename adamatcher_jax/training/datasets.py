@@ -24,6 +24,7 @@ float32, index [3] int64 (scene, i0, i1) -- what `training_loss` and `depth_grou
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import cv2
@@ -114,25 +115,39 @@ def scene_list(list_file, folder) -> list[Path]:
 
 
 class _PairDraw:
-    """Per-epoch draw of (scene, pair) indices, deterministic in (seed, epoch)."""
+    """Per-epoch draw of (scene, pair) indices, deterministic in (seed, epoch); safe under grain's
+    reader threads (the per-epoch order is cached under a lock, two epochs at a time)."""
 
     def __init__(self, counts: list[int], samples_per_scene: int | None, seed: int):
         self.counts, self.per, self.seed = counts, samples_per_scene, seed
         self.epoch_len = sum(counts) if samples_per_scene is None else samples_per_scene * len(counts)
-        self._epoch, self._order = None, None
+        self._lock = threading.Lock()
+        self._cache: dict[int, np.ndarray] = {}
+
+    def __getstate__(self):  # picklable for process-based readers
+        return {k: v for k, v in self.__dict__.items() if k not in ("_lock", "_cache")}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._lock, self._cache = threading.Lock(), {}
+
+    def order(self, epoch: int) -> np.ndarray:
+        with self._lock:
+            if epoch not in self._cache:
+                rng = np.random.default_rng([self.seed, epoch])
+                parts = []
+                for s, n in enumerate(self.counts):
+                    k = np.arange(n) if self.per is None else rng.integers(n, size=self.per)
+                    parts.append(np.stack([np.full(len(k), s), k], 1))
+                order = np.concatenate(parts)
+                if len(self._cache) >= 2:
+                    self._cache.pop(min(self._cache))
+                self._cache[epoch] = order[rng.permutation(len(order))]
+            return self._cache[epoch]
 
     def __call__(self, i: int) -> tuple[int, int]:
         e, r = divmod(int(i), self.epoch_len)
-        if e != self._epoch:
-            rng = np.random.default_rng([self.seed, e])
-            parts = []
-            for s, n in enumerate(self.counts):
-                k = np.arange(n) if self.per is None else rng.integers(n, size=self.per)
-                parts.append(np.stack([np.full(len(k), s), k], 1))
-            order = np.concatenate(parts)
-            self._order = order[rng.permutation(len(order))]
-            self._epoch = e
-        s, k = self._order[r]
+        s, k = self.order(e)[r]
         return int(s), int(k)
 
 
