@@ -81,6 +81,9 @@ def init_state(model, tx) -> tuple[nnx.GraphDef, TrainState]:
     return graphdef, TrainState(params, rest, tx.init(params), jnp.zeros((), jnp.int32))
 
 
+_norm = optax.tree.norm if hasattr(getattr(optax, "tree", None), "norm") else optax.global_norm  # optax >= 0.2.5
+
+
 def _set_bn_axis(model, axis_name):
     """Average BatchNorm batch statistics over `axis_name` (None: local statistics)."""
     for _, m in nnx.iter_graph(model):
@@ -116,7 +119,7 @@ def make_train_step(
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         terms = {k_: jnp.mean(v) for k_, v in aux["terms"].items()}
-        metrics = {"loss": loss, "grad_norm": optax.global_norm(grads), **terms, "scale": jnp.mean(aux["scale"])}
+        metrics = {"loss": loss, "grad_norm": _norm(grads), **terms, "scale": jnp.mean(aux["scale"])}
         if axis_name is not None:
             metrics = jax.lax.pmean(metrics, axis_name)
         return TrainState(params, rest, opt_state, state.step + 1), metrics
