@@ -25,6 +25,13 @@ class PreparedImage(NamedTuple):
     hw_orig: tuple[int, int]
 
 
+def need(path, what: str):
+    """`path` if it exists, else FileNotFoundError '<what> not found: <path>'."""
+    if not path.exists():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    return path
+
+
 def read_image(path: str | os.PathLike) -> np.ndarray:
     """Read any image OpenCV reads as RGB uint8 [H, W, 3]; clear errors for the usual mistakes."""
     path = os.fspath(path)

@@ -20,6 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..io import need as _need
 from . import metrics as M
 
 
@@ -37,12 +38,6 @@ class Pair:
     @property
     def kind(self):
         return "homography" if self.H_0to1 is not None else "pose"
-
-
-def _need(path: Path, what: str) -> Path:
-    if not path.exists():
-        raise FileNotFoundError(f"{what} not found: {path}")
-    return path
 
 
 # ------------------------------------------------------------------ readers

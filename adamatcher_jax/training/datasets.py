@@ -32,14 +32,9 @@ import grain
 import numpy as np
 
 from ..io import DF, prepare, read_image
+from ..io import need as _need
 
 _Source = grain.sources.RandomAccessDataSource if hasattr(grain.sources, "RandomAccessDataSource") else object
-
-
-def _need(path: Path, what: str) -> Path:
-    if not path.exists():
-        raise FileNotFoundError(f"{what} not found: {path}")
-    return path
 
 
 def read_depth(path) -> np.ndarray:
@@ -151,7 +146,26 @@ class _PairDraw:
         return int(s), int(k)
 
 
-class MegaDepthPairs(_Source):
+class _ScenePairs(_Source):
+    """Pairs grouped by scene, drawn per epoch by `_PairDraw`; `length` items (indices wrap epochs)."""
+
+    length: int
+
+    def _add_scene(self, scene, keep: list) -> None:
+        if keep:
+            self.scenes.append(scene)
+            self.pairs.append(keep)
+
+    def _start_draw(self, empty_message: str, samples_per_scene: int | None, seed: int) -> None:
+        if not self.pairs:
+            raise ValueError(empty_message)
+        self.draw = _PairDraw([len(x) for x in self.pairs], samples_per_scene, seed)
+
+    def __len__(self):
+        return self.length
+
+
+class MegaDepthPairs(_ScenePairs):
     """MegaDepth training pairs (LoFTR scene-info layout); see the module docstring."""
 
     KEYS = ("image_paths", "depth_paths", "intrinsics", "poses", "pair_infos")
@@ -190,15 +204,8 @@ class MegaDepthPairs(_Source):
                     raise ValueError(f"{p}: malformed pair_infos entry {rec!r} (expected ((i, j), overlap, ...))") from e
                 if overlap > min_overlap:
                     keep.append((int(i0), int(i1)))
-            if keep:
-                self.scenes.append((p, info))
-                self.pairs.append(keep)
-        if not self.pairs:
-            raise ValueError(f"no MegaDepth pairs with overlap > {min_overlap} in {scene_info}")
-        self.draw = _PairDraw([len(x) for x in self.pairs], samples_per_scene, seed)
-
-    def __len__(self):
-        return self.length
+            self._add_scene((p, info), keep)
+        self._start_draw(f"no MegaDepth pairs with overlap > {min_overlap} in {scene_info}", samples_per_scene, seed)
 
     def _image(self, info, idx, path):
         rel = info["image_paths"][idx]
@@ -226,7 +233,7 @@ class MegaDepthPairs(_Source):
         return out
 
 
-class ScanNetPairs(_Source):
+class ScanNetPairs(_ScenePairs):
     """ScanNet training pairs (LoFTR export); see the module docstring."""
 
     def __init__(
@@ -259,15 +266,8 @@ class ScanNetPairs(_Source):
                 raise ValueError(f"{p}: 'name' must be [N, 4] (scene, sub-scene, frame0, frame1), got shape {names.shape}")
             score = np.asarray(z["score"]) if "score" in z.files else np.ones(len(names))
             keep = [tuple(int(v) for v in n) for n, sc in zip(names, score) if sc > min_overlap]
-            if keep:
-                self.scenes.append(p)
-                self.pairs.append(keep)
-        if not self.pairs:
-            raise ValueError(f"no ScanNet pairs with score > {min_overlap} in {index}")
-        self.draw = _PairDraw([len(x) for x in self.pairs], samples_per_scene, seed)
-
-    def __len__(self):
-        return self.length
+            self._add_scene(p, keep)
+        self._start_draw(f"no ScanNet pairs with score > {min_overlap} in {index}", samples_per_scene, seed)
 
     def _pose(self, path: Path) -> np.ndarray:
         try:
