@@ -211,3 +211,20 @@ def test_unsupported_data_kind_is_a_clear_error(tmp_path):
         cfg = load_config(REPO / "configs" / f"{name}.json", ["model.preset=tiny", f"data.root={tmp_path / 'nope'}"])
         with pytest.raises(FileNotFoundError, match=what):
             train(cfg, tmp_path / name, progress=False)
+
+
+def test_homography_validation_of_the_bundled_model():
+    """Validation on held-out synthetic pairs reports sane figures for the bundled model (measured
+    precision@3px 0.33 with 20 matches per pair on these 6 pairs at step 5500)."""
+    from adamatcher_jax.cli import DEFAULT_MODEL
+    from adamatcher_jax.convert import load_official
+    from adamatcher_jax.training.loop import validate
+
+    if not DEFAULT_MODEL.exists():
+        pytest.skip("no bundled default model in this checkout")
+    gd, params, rest = nnx.split(load_official(DEFAULT_MODEL), nnx.Param, ...)
+    pairs = SyntheticPairs(list_images(require(DATA / "natural")), SyntheticConfig(), seed=12345, length=6)
+    v = validate(gd, type("S", (), {"params": params, "rest": rest}), pairs)
+    assert set(v) == {"precision@3px", "homography_acc@3px", "homography_acc@5px", "matches"}
+    assert v["matches"] > 5 and 0.15 < v["precision@3px"] <= 1.0
+    assert 0.0 <= v["homography_acc@3px"] <= v["homography_acc@5px"] <= 1.0

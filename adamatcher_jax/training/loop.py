@@ -14,7 +14,6 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
 import jax
 import numpy as np
 from flax import nnx
@@ -188,16 +187,6 @@ def build_data(cfg: dict, *, validation: bool = False):
     return SyntheticPairs(list_images(d["images"]), syn, seed=d["seed"])
 
 
-def _corner_error(k0, k1, H, side):
-    if len(k0) < 4:
-        return np.inf
-    Hest, _ = cv2.findHomography(k0, k1, cv2.RANSAC, 3.0)
-    if Hest is None:
-        return np.inf
-    c = np.array([[[0, 0], [side - 1, 0], [side - 1, side - 1], [0, side - 1]]], np.float64)
-    return float(np.mean(np.linalg.norm(cv2.perspectiveTransform(c, Hest) - cv2.perspectiveTransform(c, H), axis=-1)))
-
-
 def validate(graphdef, state, pairs, max_matches: int = 512) -> dict:
     """Eval-mode matching on held-out pairs and #matches. Homography pairs: match precision
     (reprojection < 3 px under the true homography) and corner accuracy at 3 / 5 px (RANSAC 3 px).
@@ -226,8 +215,8 @@ def validate(graphdef, state, pairs, max_matches: int = 512) -> dict:
             errs.append(M.pose_error(k0, k1, K0, K1, T) if len(k0) >= 5 else np.inf)
             continue
         H = p["H_0to1"].astype(np.float64)
-        precs.append(float(np.mean(np.linalg.norm(cv2.perspectiveTransform(k0[None], H)[0] - k1, axis=1) < 3.0)) if len(k0) else 0.0)
-        errs.append(_corner_error(k0, k1, H, p["image0"].shape[0]))
+        precs.append(float(np.mean(M.reprojection_errors(k0, k1, H) < 3.0)) if len(k0) else 0.0)
+        errs.append(M.corner_error(M.estimate_homography(k0, k1, 3.0), H, p["image0"].shape[:2]))
     errs = np.asarray(errs)
     if "K0" in pairs[0]:
         auc = {f"pose_{k}": v for k, v in M.error_auc(errs).items()}
