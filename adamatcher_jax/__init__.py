@@ -7,29 +7,50 @@ Public names:
     Matches, Intermediates               result pytrees
     Matcher, match_images, MatchResult   high-level matching of paths / arrays
     load_official, export_official       official checkpoint <-> parameters
+
+The names are imported on first use, so `import adamatcher_jax` (and the command line's `--help`)
+does not import jax.
 """
 
-from .api import functional
-from .config import AdaMatcherConfig, outdoor, tiny
-from .convert import CheckpointError, export_official, load_official, read_state_dict
-from .matcher import Matcher, MatchResult, match_images
-from .nn.model import AdaMatcher
-from .types import Intermediates, Matches
+from __future__ import annotations
 
-__all__ = [
-    "AdaMatcher",
-    "AdaMatcherConfig",
-    "CheckpointError",
-    "Intermediates",
-    "Matcher",
-    "MatchResult",
-    "Matches",
-    "export_official",
-    "functional",
-    "load_official",
-    "match_images",
-    "outdoor",
-    "read_state_dict",
-    "tiny",
-]
+import importlib
+
+_WHERE = {
+    "functional": "api",
+    "AdaMatcherConfig": "config",
+    "outdoor": "config",
+    "tiny": "config",
+    "CheckpointError": "convert",
+    "export_official": "convert",
+    "load_official": "convert",
+    "read_state_dict": "convert",
+    "Matcher": "matcher",
+    "MatchResult": "matcher",
+    "match_images": "matcher",
+    "AdaMatcher": "nn.model",
+    "Intermediates": "types",
+    "Matches": "types",
+}
+
+_SUBMODULES = {
+    "api", "bundled", "cli", "compile_cache", "config", "convert", "evaluation", "geometry", "io", "losses",
+    "matcher", "matching", "nn", "supervision", "training", "types", "viz",
+}  # fmt: skip
+
+__all__ = sorted(_WHERE)
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        value = getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    if name in _SUBMODULES:
+        return importlib.import_module(f".{name}", __name__)
+    raise AttributeError(f"module 'adamatcher_jax' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_WHERE))

@@ -7,17 +7,28 @@ import os
 import sys
 from pathlib import Path
 
-NO_WEIGHTS = (
-    "no default model is bundled in this installation: pass --weights PATH, an official AdaMatcher checkpoint "
-    "(.ckpt/.pth, needs torch), a converted .npz (e.g. ../shared/reference/weights.npz) or a train.py model.npz"
-)
-DEFAULT_MODEL = Path(__file__).resolve().parent / "assets" / "default_model.npz"
+
+def _say(msg: str) -> None:
+    """Progress for the person at the terminal (stderr, at once); results go to stdout."""
+    print(msg, file=sys.stderr, flush=True)
 
 
 def _default_weights() -> str:
-    if DEFAULT_MODEL.exists():
-        return str(DEFAULT_MODEL)
-    raise SystemExit(f"error: {NO_WEIGHTS}")
+    from .bundled import default_weights
+
+    return str(default_weights())
+
+
+def _describe_weights(args) -> str:
+    if args.weights:
+        return args.weights
+    from .bundled import DEFAULT_MODEL
+
+    try:
+        rel = DEFAULT_MODEL.relative_to(Path.cwd())
+    except ValueError:
+        rel = DEFAULT_MODEL
+    return f"the bundled model ({rel})"
 
 
 def _resize(v: str):
@@ -28,8 +39,21 @@ def _resize(v: str):
     except ValueError:
         raise argparse.ArgumentTypeError(f"--resize takes a longest side in pixels or 'none', got {v!r}") from None
     if n < 32:
-        raise argparse.ArgumentTypeError("--resize must be at least 32")
+        raise argparse.ArgumentTypeError(f"--resize must be at least 32 (the model works on 1/32 patches), got {n}")
     return n
+
+
+def _positive(flag: str):
+    def parse(v: str) -> int:
+        try:
+            n = int(v)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} takes a whole number, got {v!r}") from None
+        if n < 1:
+            raise argparse.ArgumentTypeError(f"{flag} must be at least 1, got {n}")
+        return n
+
+    return parse
 
 
 def _check_writable(path: str | None, what: str):
@@ -45,18 +69,25 @@ def _check_writable(path: str | None, what: str):
 
 
 def _matcher(args):
+    import time
     from dataclasses import replace
 
     from .config import AdaMatcherConfig
-    from .matcher import Matcher
 
     weights = args.weights or _default_weights()
-    cfg = AdaMatcherConfig()
-    if args.max_matches:
-        cfg = replace(cfg, max_matches=args.max_matches)
+    t = time.perf_counter()
+    from .matcher import Matcher  # imports jax
+
+    cfg = replace(AdaMatcherConfig(), max_matches=args.max_matches)
     if args.bf16:
         cfg = replace(cfg, compute_dtype="bfloat16")
-    return Matcher.from_weights(weights, cfg)
+    m = Matcher.from_weights(weights, cfg, compilation_cache=args.cache)
+    c = m.model.cfg
+    _say(
+        f"loaded {m.num_params:,} parameters (d_model {c.d_model}, {c.assignment} assignment, {c.compute_dtype}, "
+        f"{c.max_matches} match slots) in {time.perf_counter() - t:.1f} s"
+    )
+    return m
 
 
 def _write(result, rgb0, rgb1, output, viz):
@@ -68,23 +99,32 @@ def _write(result, rgb0, rgb1, output, viz):
         save_rgb(viz, result.draw(rgb0, rgb1))
 
 
-def cmd_match(args) -> int:
-    from . import io
+def _sizes(rgb, p) -> str:
+    (h, w), (ih, iw) = rgb.shape[:2], p.image.shape[:2]
+    ch, cw = int(p.mask[:, 0].sum()), int(p.mask[0].sum())
+    pad = f", padded to {ih}x{iw}" if (ch, cw) != (ih, iw) else ""
+    return f"{h}x{w} -> {ch}x{cw}{pad}"
 
+
+def cmd_match(args) -> int:
+    _say(f"adamatcher-jax match: {args.image0} + {args.image1} with {_describe_weights(args)}")
     if not args.weights:
         _default_weights()
     _check_writable(args.output, "matches")
     _check_writable(args.viz, "picture")
+    from . import io
+
     rgb0, rgb1 = io.read_image(args.image0), io.read_image(args.image1)
     matcher = _matcher(args)
-    result = matcher.match(rgb0, rgb1, resize=args.resize, square=args.square)
+    _, _, p0, p1 = matcher.prepare(rgb0, rgb1, resize=args.resize, square=args.square)
+    _say(f"image0 {_sizes(rgb0, p0)}, image1 {_sizes(rgb1, p1)} (resize {args.resize}, square padding {args.square})")
+    result = matcher.match_prepared(p0, p1, log=_say)
     _write(result, rgb0, rgb1, args.output, args.viz)
-    trunc = " (truncated to --max-matches)" if result.truncated else ""
+    trunc = f" (truncated: {result.num_proposals} proposals, raise --max-matches)" if result.truncated else ""
     print(
         f"{len(result)} matches{trunc}, direction {result.direction}, scale {result.scale:.3f}, "
-        f"{result.seconds:.2f} s (includes compilation on the first call)"
-        + (f" -> {args.output}" if args.output else "")
-        + (f", {args.viz}" if args.viz else "")
+        f"{result.seconds:.2f} s to match" + (f" -> {args.output}" if args.output else "") + (f", {args.viz}" if args.viz else ""),
+        flush=True,
     )
     return 0
 
@@ -101,6 +141,7 @@ def cmd_match_pairs(args) -> int:
         raise ValueError(f"{pairs_file}: lines {bad[:10]} do not hold two image paths")
     out_dir = Path(args.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    _say(f"adamatcher-jax match-pairs: {len(lines)} pairs from {pairs_file} with {_describe_weights(args)} -> {out_dir}")
     matcher = _matcher(args)
     base = pairs_file.parent
     done = skipped = 0
@@ -114,7 +155,7 @@ def cmd_match_pairs(args) -> int:
             continue
         try:
             rgb0, rgb1 = io.read_image(pa), io.read_image(pb)
-            r = matcher.match(rgb0, rgb1, resize=args.resize, square=args.square)
+            r = matcher.match(rgb0, rgb1, resize=args.resize, square=args.square, log=_say)
             _write(r, rgb0, rgb1, out, out_dir / f"{stem}.png" if args.viz else None)
             done += 1
             msg = f"{len(r)} matches, {r.seconds:.1f} s"
@@ -175,7 +216,7 @@ def cmd_eval(args) -> int:
             weights,
             resize=args.resize,
             square=args.square,
-            max_matches=args.max_matches or 4096,
+            max_matches=args.max_matches,
             assignment=args.assignment,
             compute_dtype="bfloat16" if args.bf16 else "float32",
         )
@@ -188,7 +229,7 @@ def cmd_eval(args) -> int:
         if kind == "homography"
         else ["auc@5", "auc@10", "auc@20", "prec@1e-04", "prec@5e-04", "median_error"]
     )
-    table = P.markdown_table({label: s}, keys + ["mean_matches"])
+    table = P.markdown_table({label: s}, keys + ["mean_matches"]) + f"\n\n{s['caption']}"
     (Path(out) / "results.md").write_text(table + "\n")
     P.plot_accuracy({label: s}, Path(out) / "accuracy.png", kind=kind, max_t=10 if kind == "homography" else 20)
     print(table)
@@ -210,7 +251,15 @@ def build_parser() -> argparse.ArgumentParser:
             default=832,
             help="longest side (floored to /32, padded to a square; default 832) or 'none' (pad only)",
         )
-        p.add_argument("--max-matches", type=int, default=None, help="match slots (default 4096)")
+        p.add_argument(
+            "--max-matches", type=_positive("--max-matches"), default=4096, help="match slots; the most confident are kept (default 4096)"
+        )
+        p.add_argument(
+            "--no-cache",
+            dest="cache",
+            action="store_false",
+            help="do not use the persistent compilation cache (also: ADAMATCHER_JAX_NO_CACHE=1)",
+        )
         p.add_argument("--bf16", action="store_true", help="compute in bfloat16 (fast on GPU/TPU; float32 is the parity path)")
         p.add_argument(
             "--no-square",
@@ -244,7 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
     common(e)
     e.add_argument("--sift", action="store_true", help="evaluate the OpenCV SIFT baseline instead of the model")
     e.add_argument("--assignment", default="adaptive", choices=["adaptive", "one_to_one"], help="coarse assignment (ablation)")
-    e.add_argument("--ransac-runs", type=int, default=1, help="average the pose error over this many RANSAC runs")
+    e.add_argument("--ransac-runs", type=_positive("--ransac-runs"), default=1, help="average the pose error over this many RANSAC runs")
     e.add_argument("--out", help="output directory (default eval/<benchmark>_<method>)")
     e.add_argument("--overwrite", action="store_true", help="recompute and replace results of other settings")
     e.set_defaults(func=cmd_eval)

@@ -71,8 +71,9 @@ class AdaMatcherConfig:
             raise ValueError(f"assignment must be 'adaptive' or 'one_to_one', got {self.assignment!r}")
         if self.compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
-        if self.max_matches < 1 or self.fine_chunk < 1:
-            raise ValueError("max_matches and fine_chunk must be positive")
+        for name in ("max_matches", "fine_chunk"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a whole number >= 1, got {getattr(self, name)!r}")
 
     @property
     def cas_hidden(self) -> int:
@@ -115,4 +116,20 @@ def tiny(**overrides) -> AdaMatcherConfig:
     return dataclasses.replace(base, **overrides)
 
 
-PRESETS = {"outdoor": outdoor, "tiny": tiny}
+def small(**overrides) -> AdaMatcherConfig:
+    """Between tiny and outdoor (about 4x tiny's parameters): the CPU-trainable middle size."""
+    base = AdaMatcherConfig(
+        initial_dim=32,
+        block_dims=(32, 48, 64),
+        d_model=64,
+        nhead=4,
+        d_fine=32,
+        fine_groups=8,
+        max_matches=1024,
+        fine_chunk=256,
+        fine_canvas_sizes=(5, 12, 25),
+    )
+    return dataclasses.replace(base, **overrides)
+
+
+PRESETS = {"outdoor": outdoor, "small": small, "tiny": tiny}

@@ -30,7 +30,7 @@ class MatchResult:
     keypoints0, keypoints1 [N, 2] float32; confidence [N]; std [N] refinement spread;
     covisibility0/1 [h/8, w/8] co-visibility probabilities of the (resized, padded) model input;
     scale0/1 (sx, sy) from model-input to original pixels; direction, scale, truncated as in `Matches`;
-    seconds: wall time of the model call.
+    seconds: wall time of the model call (after compilation).
     """
 
     keypoints0: np.ndarray
@@ -78,24 +78,75 @@ class MatchResult:
 
 
 class Matcher:
-    def __init__(self, model: AdaMatcher):
+    """A model with its jitted forward pass, compiled once per input size.
+
+    compilation_cache: turn on JAX's persistent compilation cache (`adamatcher_jax.compile_cache`;
+    opt out with False or ADAMATCHER_JAX_NO_CACHE=1), so that another process matching images of
+    the same sizes loads the compiled function instead of compiling it again.
+    """
+
+    def __init__(self, model: AdaMatcher, *, compilation_cache: bool = True):
+        from . import compile_cache
+
+        self.cache_dir = compile_cache.enable() if compilation_cache else None
         self.model = model
         apply, self.variables = functional(model)
-        self._fn = jax.jit(apply)
+        self._jit = jax.jit(apply)
+        self._compiled: dict = {}
 
     @classmethod
-    def from_weights(cls, path: str | os.PathLike, cfg=None) -> Matcher:
+    def from_weights(cls, path: str | os.PathLike, cfg=None, **kw) -> Matcher:
         from .convert import load_official
 
-        return cls(load_official(path, cfg))
+        return cls(load_official(path, cfg), **kw)
 
-    def match(self, image0, image1, *, resize: int | None = 832, square: bool = True) -> MatchResult:
+    @property
+    def num_params(self) -> int:
+        return int(sum(np.size(x) for x in jax.tree.leaves(self.variables[0])))
+
+    def prepare(self, image0, image1, *, resize: int | None = 832, square: bool = True):
+        """RGB uint8 originals and the two model inputs (`io.PreparedImage`)."""
         rgb0 = io.as_rgb_uint8(image0, "image0")
         rgb1 = io.as_rgb_uint8(image1, "image1")
-        p0 = io.prepare(rgb0, resize, square=square)
-        p1 = io.prepare(rgb1, resize, square=square)
+        return rgb0, rgb1, io.prepare(rgb0, resize, square=square), io.prepare(rgb1, resize, square=square)
+
+    def is_compiled(self, p0: io.PreparedImage, p1: io.PreparedImage) -> bool:
+        return self._key(p0, p1) in self._compiled
+
+    @staticmethod
+    def _key(p0, p1):
+        return p0.image.shape, p1.image.shape
+
+    def compile(self, p0: io.PreparedImage, p1: io.PreparedImage, log=None):
+        """The executable for these input sizes (compiled, or loaded from the persistent cache)."""
+        key = self._key(p0, p1)
+        if key not in self._compiled:
+            from . import compile_cache
+
+            (h0, w0), (h1, w1) = p0.image.shape[:2], p1.image.shape[:2]
+            if log:
+                where = f"cached in {self.cache_dir} for the next call" if self.cache_dir else "not cached: --no-cache"
+                log(f"compiling for {h0}x{w0} + {h1}x{w1} ({where}) ...")
+            hits0, _ = compile_cache.counts()
+            t = time.perf_counter()
+            args = (self.variables, p0.image, p1.image, p0.mask, p1.mask, p0.scale, p1.scale)
+            self._compiled[key] = self._jit.lower(*args).compile()
+            if log:
+                how = "loaded from the compilation cache" if compile_cache.counts()[0] > hits0 else "compiled"
+                log(f"{how} in {time.perf_counter() - t:.1f} s")
+        return self._compiled[key]
+
+    def match(self, image0, image1, *, resize: int | None = 832, square: bool = True, log=None) -> MatchResult:
+        """Match two images (paths, or RGB arrays uint8 / float in [0, 1]). `resize`: longest side
+        of the model input (None: pad only); `square`: pad to a square (the MegaDepth protocol).
+        `log`: a callable that receives progress lines (e.g. print) when it compiles."""
+        rgb0, rgb1, p0, p1 = self.prepare(image0, image1, resize=resize, square=square)
+        return self.match_prepared(p0, p1, log=log)
+
+    def match_prepared(self, p0: io.PreparedImage, p1: io.PreparedImage, *, log=None) -> MatchResult:
+        fn = self.compile(p0, p1, log=log)
         t = time.perf_counter()
-        out = self._fn(self.variables, p0.image, p1.image, p0.mask, p1.mask, p0.scale, p1.scale)
+        out = fn(self.variables, p0.image, p1.image, p0.mask, p1.mask, p0.scale, p1.scale)
         out = jax.device_get(out)
         seconds = time.perf_counter() - t
         v = np.asarray(out.valid)
@@ -128,14 +179,9 @@ def match_images(
     if model is not None:
         return Matcher(model).match(image0, image1, resize=resize)
     if weights is None:
-        from .cli import DEFAULT_MODEL
+        from .bundled import default_weights
 
-        if not DEFAULT_MODEL.exists():
-            raise ValueError(
-                "no default model is bundled in this installation: pass weights= (an official AdaMatcher .ckpt, "
-                "a converted .npz such as shared/reference/weights.npz, or a train.py model.npz) or model="
-            )
-        weights = DEFAULT_MODEL
+        weights = default_weights()
     key = os.path.abspath(os.fspath(weights))
     if key not in _DEFAULT:
         _DEFAULT[key] = Matcher.from_weights(key)

@@ -35,30 +35,66 @@ def draw_matches(
             im = np.where(on[..., None], im, im * 0.35)
         ims.append(im)
     h = max(ims[0].shape[0], ims[1].shape[0])
-    gap = 8
     w0 = ims[0].shape[1]
-    canvas = np.full((h, w0 + gap + ims[1].shape[1], 3), 255, np.float32)
+    width = w0 + ims[1].shape[1]
+    u = max(1.0, max(h, width / 2) / 640)  # drawing unit: text, dots and lines grow with the picture
+    gap = int(round(8 * u))
+    canvas = np.full((h, width + gap, 3), 255, np.float32)
     canvas[: ims[0].shape[0], :w0] = ims[0]
     canvas[: ims[1].shape[0], w0 + gap :] = ims[1]
     canvas = canvas.clip(0, 255).astype(np.uint8)
     n = len(confidence)
     lo, hi = (float(confidence.min()), float(confidence.max())) if n else (0.0, 1.0)
     t = np.zeros(n) if hi <= lo else (confidence - lo) / (hi - lo)
-    colours = cv2.applyColorMap(np.uint8(255 * t)[:, None], cv2.COLORMAP_TURBO)[:, 0, ::-1] if n else []
+    colours = _turbo(t) if n else []
+    radius, thick = max(1, int(round(1.5 * u))), max(1, int(round(u)))
     # every match as a dot in both images; lines for an even subsample (readable with thousands)
     for i in range(n):
         c = tuple(int(v) for v in colours[i])
-        cv2.circle(canvas, (int(round(kpts0[i, 0])), int(round(kpts0[i, 1]))), 1, c, -1)
-        cv2.circle(canvas, (int(round(kpts1[i, 0])) + w0 + gap, int(round(kpts1[i, 1]))), 1, c, -1)
+        cv2.circle(canvas, (int(round(kpts0[i, 0])), int(round(kpts0[i, 1]))), radius, c, -1)
+        cv2.circle(canvas, (int(round(kpts1[i, 0])) + w0 + gap, int(round(kpts1[i, 1]))), radius, c, -1)
     lines = np.linspace(0, n - 1, min(n, max_lines)).astype(int) if n else []
     for i in lines:
         p0 = (int(round(kpts0[i, 0])), int(round(kpts0[i, 1])))
         p1 = (int(round(kpts1[i, 0])) + w0 + gap, int(round(kpts1[i, 1])))
-        cv2.line(canvas, p0, p1, tuple(int(v) for v in colours[i]), 1, cv2.LINE_AA)
+        cv2.line(canvas, p0, p1, tuple(int(v) for v in colours[i]), thick, cv2.LINE_AA)
     text = (title or f"{n} matches") + (f" ({len(lines)} lines drawn)" if n > max_lines else "")
-    cv2.putText(canvas, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(canvas, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 1, cv2.LINE_AA)
-    return canvas
+    _text(canvas, text, (int(10 * u), int(28 * u)), 0.8 * u, outline=True)
+    legend = _legend(canvas.shape[1], u, (lo, hi), shaded=covis0 is not None or covis1 is not None)
+    return np.concatenate([canvas, legend], axis=0)
+
+
+def _turbo(t: np.ndarray) -> np.ndarray:
+    """[N] values in [0, 1] -> [N, 3] RGB uint8 of the turbo colour map."""
+    return cv2.applyColorMap(np.uint8(np.clip(255 * np.asarray(t), 0, 255))[:, None], cv2.COLORMAP_TURBO)[:, 0, ::-1]
+
+
+def _text(img, text, org, scale, *, colour=(255, 255, 255), outline=False):
+    thick = max(1, int(round(2 * scale)))
+    if outline:
+        cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2 * max(1, thick // 2), cv2.LINE_AA)
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thick, cv2.LINE_AA)
+
+
+def _legend(width: int, u: float, conf_range, *, shaded: bool) -> np.ndarray:
+    """A white band under the picture: the confidence colour bar and what the darkened areas mean."""
+    bh = int(round(36 * u))
+    band = np.full((bh, width, 3), 255, np.uint8)
+    scale, black = 0.5 * u, (0, 0, 0)
+    x, y = int(10 * u), int(24 * u)
+    _text(band, "confidence", (x, y), scale, colour=black)
+    x += int(95 * u)
+    _text(band, f"{conf_range[0]:.2f}", (x, y), scale, colour=black)
+    x += int(42 * u)
+    bar_w, bar_h = int(160 * u), int(14 * u)
+    band[y - bar_h : y, x : x + bar_w] = _turbo(np.linspace(0, 1, bar_w))[None]
+    x += bar_w + int(6 * u)
+    _text(band, f"{conf_range[1]:.2f}", (x, y), scale, colour=black)
+    if shaded:
+        x += int(70 * u)
+        band[y - bar_h : y, x : x + bar_h] = (60, 60, 60)
+        _text(band, "darkened: predicted not co-visible", (x + bar_h + int(6 * u), y), scale, colour=black)
+    return band
 
 
 def save_rgb(path, rgb: np.ndarray) -> None:

@@ -13,7 +13,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from adamatcher_jax.cli import DEFAULT_MODEL  # noqa: E402
+from adamatcher_jax.bundled import DEFAULT_MODEL  # noqa: E402
 from adamatcher_jax.evaluation import pipelines as P  # noqa: E402
 
 H_KEYS = ["acc@1px", "acc@3px", "acc@5px", "auc@3px", "auc@5px", "auc@10px", "mma@1", "mma@3", "mma@5", "mean_matches"]
@@ -42,9 +42,17 @@ def main() -> int:
         f"(config {model.cfg.block_dims}, d_model {model.cfg.d_model}), resize {a.resize} (square padded). "
         "SIFT: OpenCV 8000 features, ratio 0.8, <= 1024 matches by descriptor distance. "
         "Protocols: `adamatcher_jax/evaluation/metrics.py` (homography: RANSAC 3 px, mean corner error; "
-        "pose: LoFTR, 0.5 px / mean focal, prob 0.99999). Command: `python benchmarks/eval_shared.py`.",
+        "pose: LoFTR, 0.5 px / mean focal, prob 0.99999). This file: "
+        f"`python benchmarks/eval_shared.py --resize {a.resize}`{'' if a.weights == str(DEFAULT_MODEL) else ' --weights ' + a.weights}; "
+        "each table names the equivalent `adamatcher-jax eval` commands and the settings of each row.",
         "",
     ]
+    w = "" if a.weights == str(DEFAULT_MODEL) else f" --weights {a.weights}"
+    cli = {
+        "homography": "adamatcher-jax eval homography --data ../shared/data",
+        "strecha": "adamatcher-jax eval pose --data ../shared/data --pairs ../shared/data/pose/strecha/pairs.json",
+        "scannet_sample": "adamatcher-jax eval pose --data ../shared/data --pairs ../shared/data/pose/scannet_sample/pairs.json",
+    }
     docs = Path(a.docs)
     for name, pairs in sets.items():
         res = {
@@ -53,6 +61,8 @@ def main() -> int:
         }
         kind = "homography" if name == "homography" else "pose"
         lines += [f"## {name} ({len(pairs)} pairs)", "", P.markdown_table(res, H_KEYS if kind == "homography" else P_KEYS), ""]
+        lines += ["Settings:", ""] + [f"* {lab}: {r['caption']}" for lab, r in res.items()] + [""]
+        lines += ["Commands:", "", "```bash", f"{cli[name]} --sift", f"{cli[name]} --resize {a.resize}{w}", "```", ""]
         png = docs / f"results_{name}.png"
         P.plot_accuracy(res, png, kind=kind, max_t=10 if kind == "homography" else 20)
         lines += [f"![accuracy vs threshold]({png.name})", ""]

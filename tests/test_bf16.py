@@ -11,7 +11,7 @@ from flax import nnx
 
 from adamatcher_jax import AdaMatcher, tiny
 from adamatcher_jax.api import functional
-from adamatcher_jax.cli import DEFAULT_MODEL
+from adamatcher_jax.bundled import DEFAULT_MODEL
 from adamatcher_jax.convert import load_official
 from adamatcher_jax.training.data import SyntheticConfig, SyntheticPairs, batches, list_images
 from adamatcher_jax.training.step import OptimConfig, init_state, make_optimizer, make_train_step

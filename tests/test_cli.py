@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from adamatcher_jax import Matcher, cli, match_images
+from adamatcher_jax import Matcher, bundled, cli, match_images
 
 from .conftest import DATA, REFERENCE, REPO, load_pair, require
 
@@ -111,14 +111,17 @@ def test_wrong_architecture_weights_list_keys(tmp_path, capsys):
     assert "wrong shapes" in err and "backbone.conv1.weight" in err
 
 
-def test_no_weights_explains(tmp_path, monkeypatch):
-    monkeypatch.setattr(cli, "DEFAULT_MODEL", tmp_path / "absent.npz")  # an installation without the bundled model
-    with pytest.raises(SystemExit, match="--weights"):
-        cli.main(["match", "a.jpg", "b.jpg"])
+def test_no_weights_explains(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(bundled, "DEFAULT_MODEL", tmp_path / "absent.npz")  # an installation without the bundled model
+    assert cli.main(["match", "a.jpg", "b.jpg"]) == 2
+    err = capsys.readouterr().err
+    assert "no default model is bundled" in err and "--weights" in err and "Traceback" not in err
+    with pytest.raises(FileNotFoundError, match="weights="):
+        match_images(np.zeros((64, 64, 3), np.uint8), np.zeros((64, 64, 3), np.uint8))
 
 
 def test_default_model_is_used_without_weights():
-    if not cli.DEFAULT_MODEL.exists():
+    if not bundled.DEFAULT_MODEL.exists():
         pytest.skip("no bundled default model in this checkout")
     p = subprocess.run([sys.executable, "-m", "adamatcher_jax.cli", "match", "a.jpg", "b.jpg"], capture_output=True, text=True, cwd=REPO)
     assert p.returncode == 2 and "image not found" in p.stderr and "Traceback" not in p.stderr
@@ -147,7 +150,7 @@ def test_matcher_array_input_errors(weights):
 
 @pytest.mark.slow
 def test_match_bf16_with_bundled_model(tmp_path):
-    if not cli.DEFAULT_MODEL.exists():
+    if not bundled.DEFAULT_MODEL.exists():
         pytest.skip("no bundled default model in this checkout")
     out = tmp_path / "m.npz"
     args = ["match", str(ASSETS / "st_pauls_0.jpg"), str(ASSETS / "st_pauls_1.jpg"), "--resize", "256", "--bf16"]
@@ -155,3 +158,119 @@ def test_match_bf16_with_bundled_model(tmp_path):
     assert rc == 0
     z = np.load(out)
     assert z["keypoints0"].dtype == np.float32 and np.isfinite(z["keypoints0"]).all()
+
+
+def _bundled_pair():
+    return str(ASSETS / "st_pauls_0.jpg"), str(ASSETS / "st_pauls_1.jpg")
+
+
+def test_help_does_not_import_jax():
+    """`--help` parses arguments before anything heavy is imported (it returns in well under a second)."""
+    code = (
+        "import sys\nfrom adamatcher_jax import cli\n"
+        "for argv in (['--help'], ['match', '--help'], ['eval', '--help']):\n"
+        "    try:\n        cli.main(argv)\n    except SystemExit as e:\n        assert e.code == 0, e.code\n"
+        "print('JAX IMPORTED' if 'jax' in sys.modules else 'NO JAX')\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip().endswith("NO JAX") and "--max-matches" in p.stdout and "--no-cache" in p.stdout
+
+
+FIRST_LINE = """
+import json, sys
+from adamatcher_jax import cli
+
+class Spy:
+    def __init__(self, f):
+        self.f, self.lines = f, []
+    def write(self, s):
+        if s.strip():
+            self.lines.append((s.strip(), "jax" in sys.modules))
+        return self.f.write(s)
+    def flush(self):
+        self.f.flush()
+
+spy = Spy(sys.stderr)
+sys.stderr = spy
+rc = cli.main(sys.argv[1:])
+sys.stderr = spy.f
+print(json.dumps({"rc": rc, "lines": spy.lines}))
+"""
+
+
+def test_cli_says_what_it_does_before_importing_jax(tmp_path):
+    a, b = _bundled_pair()
+    argv = ["match", a, b, "--resize", "64", "--output", str(tmp_path / "m.npz"), "--viz", str(tmp_path / "m.png")]
+    p = subprocess.run([sys.executable, "-c", FIRST_LINE, *argv], capture_output=True, text=True, cwd=REPO)
+    assert p.returncode == 0, p.stderr[-3000:]
+    import json
+
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    assert r["rc"] == 0
+    lines = r["lines"]
+    first, jax_loaded = lines[0]
+    assert first.startswith("adamatcher-jax match: ") and "bundled model" in first and not jax_loaded
+    text = "\n".join(t for t, _ in lines)
+    assert "parameters" in text and "image0 448x640 -> 32x64, padded to 64x64" in text
+    assert "compiling for 64x64 + 64x64" in text
+    assert ("compiled in" in text) or ("loaded from the compilation cache in" in text)
+
+
+@pytest.mark.parametrize(
+    "flag,value,msg",
+    [
+        ("--max-matches", "0", "--max-matches must be at least 1, got 0"),
+        ("--max-matches", "-3", "--max-matches must be at least 1, got -3"),
+        ("--max-matches", "many", "--max-matches takes a whole number, got 'many'"),
+        ("--resize", "16", "--resize must be at least 32"),
+        ("--resize", "big", "--resize takes a longest side in pixels or 'none'"),
+    ],
+)
+def test_cli_numbers_are_validated(flag, value, msg, capsys):
+    a, b = _bundled_pair()
+    with pytest.raises(SystemExit) as e:
+        cli.main(["match", a, b, flag, value])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert msg in err and "Traceback" not in err and "fine_chunk" not in err
+
+
+def test_eval_ransac_runs_is_validated(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["eval", "homography", "--data", ".", "--sift", "--ransac-runs", "0"])
+    assert "--ransac-runs must be at least 1, got 0" in capsys.readouterr().err
+
+
+def test_config_errors_name_the_field():
+    from adamatcher_jax import tiny
+
+    with pytest.raises(ValueError, match="max_matches must be a whole number >= 1, got 0"):
+        tiny(max_matches=0)
+
+
+def test_picture_scales_with_the_image_and_has_a_legend():
+    from adamatcher_jax.viz import draw_matches
+
+    rng = np.random.default_rng(0)
+    pics = []
+    for w in (640, 3200):
+        h = w * 3 // 4
+        im = np.full((h, w, 3), 128, np.uint8)
+        k = rng.uniform(0, [w, h], (50, 2))
+        cov = np.ones((h // 8, w // 8))
+        cov[: h // 16] = 0  # top half predicted not co-visible
+        pics.append((h, draw_matches(im, im, k, k, rng.uniform(0.5, 1, 50), covis0=cov, covis1=cov, title="50 matches")))
+    (h_s, small), (h_l, large) = pics
+    band_s, band_l = small.shape[0] - h_s, large.shape[0] - h_l
+    assert band_s >= 30 and band_l >= 4 * band_s  # the legend band grows with the picture
+    for h, pic, band in ((h_s, small, band_s), (h_l, large, band_l)):
+        legend = pic[h:]
+        assert (legend != 255).any(axis=2).mean() > 0.01  # colour bar and text drawn
+        colourful = (legend.max(axis=2).astype(int) - legend.min(axis=2)) > 100
+        assert colourful.sum() > 0.5 * band * band  # the confidence colour bar
+        # the caption is white text with a black outline in the top-left corner, scaled with the picture
+        corner = pic[: band * 1, : band * 6]
+        assert (corner == 255).all(axis=2).sum() > 0.01 * corner.shape[0] * corner.shape[1]
+    # darkened top half, untouched bottom half
+    assert np.median(small[h_s // 4 : h_s // 2 - 8, :640]) < 60 and np.median(small[h_s // 2 + 8 :, :640]) == 128

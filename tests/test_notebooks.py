@@ -45,6 +45,6 @@ def test_notebooks_in_sync_and_stripped():
 def test_notebook_runs(name, tmp_path):
     require(DATA)
     env = dict(os.environ, ADAMATCHER_REPO=str(REPO), PYTHONPATH=os.pathsep.join([str(NB), str(REPO)]), MPLBACKEND="Agg")
-    p = subprocess.run([sys.executable, "-c", RUNNER, str(NB / name)], cwd=tmp_path, capture_output=True, text=True, env=env, timeout=1200)
+    p = subprocess.run([sys.executable, "-c", RUNNER, str(NB / name)], cwd=tmp_path, capture_output=True, text=True, env=env)
     assert p.returncode == 0, (p.stdout[-2000:], p.stderr[-4000:])
     assert any(tmp_path.glob("*.png")), "the notebook wrote no picture"

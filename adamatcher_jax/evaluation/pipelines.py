@@ -345,12 +345,43 @@ def evaluate(
     if pose_errs:
         metrics.update(M.pose_summary(pose_errs, precs))
     metrics["mean_matches"] = float(np.mean([r["matches"] for r in per_pair])) if per_pair else 0.0
-    summary = {**settings, "pairs": len(pairs), "metrics": metrics, "versions": versions(), "per_pair": per_pair}
+    summary = {
+        **settings,
+        "caption": describe(settings),
+        "pairs": len(pairs),
+        "metrics": metrics,
+        "versions": versions(),
+        "per_pair": per_pair,
+    }
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     return summary
 
 
 # ------------------------------------------------------------------ reports
+
+
+def describe(settings: dict) -> str:
+    """One line naming what produced a result: matcher, weights, input protocol, thresholds, RANSAC."""
+    m, pr = settings["matcher"], settings.get("protocol", {})
+    if m.get("matcher") == "adamatcher-jax":
+        c = m.get("model", {})
+        resize = "none (pad only)" if m.get("resize") is None else m.get("resize")
+        what = (
+            f"adamatcher-jax, weights {m.get('weights')} (sha256 {m.get('weights_sha256')}), resize {resize}, "
+            f"square padding {'on' if m.get('square') else 'off'}, {m.get('assignment')} assignment, "
+            f"proposal threshold {c.get('inference_conf_threshold')}, co-visibility threshold {c.get('cas_threshold')}, "
+            f"<= {c.get('max_matches')} matches, {c.get('compute_dtype')}"
+        )
+    else:
+        what = ", ".join(f"{k} {v}" for k, v in m.items())
+    if settings.get("benchmark") in ("homography", "hpatches"):
+        proto = f"RANSAC homography {pr.get('ransac_homography_px')} px, corner error"
+    else:
+        proto = (
+            f"RANSAC essential {pr.get('ransac_pose_px')} px / mean focal, "
+            f"confidence {pr.get('ransac_conf')}, {pr.get('ransac_runs')} run(s)"
+        )
+    return f"{settings.get('benchmark')}: {what}; {proto}"
 
 
 def markdown_table(summaries: dict, keys) -> str:
