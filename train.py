@@ -20,12 +20,21 @@ def main(argv=None) -> int:
     ap.add_argument("--stop-after", type=int, default=None, help="leave after this many steps (resume later)")
     ap.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     ap.add_argument("--no-progress", action="store_true")
+    mp = ap.add_argument_group(
+        "multi-process data parallelism (jax.distributed; also JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID)"
+    )
+    mp.add_argument("--coordinator", help="host:port of process 0")
+    mp.add_argument("--num-processes", type=int, help="number of processes")
+    mp.add_argument("--process-id", type=int, help="index of this process in [0, num-processes)")
     args = ap.parse_args(argv)
+    from adamatcher_jax.training import distributed
     from adamatcher_jax.training.checkpoint import TrainCheckpointError
     from adamatcher_jax.training.loop import load_config, train
 
     try:
         cfg = load_config(args.config, args.set)
+        if not args.print_config:
+            distributed.initialize(args.coordinator, args.num_processes, args.process_id)
         if args.print_config:
             print(json.dumps(cfg, indent=2, sort_keys=True))
             return 0
@@ -33,7 +42,8 @@ def main(argv=None) -> int:
     except (FileNotFoundError, ImportError, KeyError, ValueError, TrainCheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(json.dumps(summary, indent=2))
+    if distributed.is_main():
+        print(json.dumps(summary, indent=2))
     return 0
 
 

@@ -1,10 +1,8 @@
 """Training: loss and gradients of the tiny preset, exact resume, checkpoint errors, data parallel."""
 
 import json
-import os
 import subprocess
 import sys
-import textwrap
 
 import jax
 import numpy as np
@@ -133,74 +131,6 @@ def test_train_cli_config_and_errors(tmp_path):
     assert p.returncode == 2 and "image folder not found" in p.stderr
 
 
-SHARDED = textwrap.dedent(
-    """
-    import os, sys, json
-    import jax, numpy as np, optax
-    from flax import nnx
-    sys.path.insert(0, {repo!r})
-    from adamatcher_jax import AdaMatcher, tiny
-    from adamatcher_jax.training.data import SyntheticPairs, SyntheticConfig, batches, list_images
-    from adamatcher_jax.training.step import OptimConfig, make_optimizer, init_state, make_train_step, data_mesh, shard_batch, replicate
-    assert jax.device_count() == 4
-    src = SyntheticPairs(list_images({images!r}), SyntheticConfig(size=256), seed=0)
-    batch = next(batches(src, 4, num_threads=1))
-    tx = optax.sgd(1.0)  # linear update: new params = params - grad, so parameters compare gradients
-    gd, state = init_state(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), tx)
-    step = jax.jit(make_train_step(gd, tx))
-    single, m1 = step(state, batch, jax.random.key(0))              # one device (device 0)
-    mesh = data_mesh()
-    sharded, m2 = step(replicate(state, mesh), shard_batch(batch, mesh), jax.random.key(0))  # 4 devices
-    assert len(shard_batch(batch, mesh)["image0"].sharding.device_set) == 4
-    p0 = jax.tree.leaves(state.params)
-    g1 = [np.asarray(x) - np.asarray(y) for x, y in zip(p0, jax.tree.leaves(jax.device_get(single.params)))]
-    g2 = [np.asarray(x) - np.asarray(y) for x, y in zip(p0, jax.tree.leaves(jax.device_get(sharded.params)))]
-    gerr = max(float(np.max(np.abs(x - y))) for x, y in zip(g1, g2)) / max(float(np.max(np.abs(x))) for x in g1)
-    r1 = jax.tree.leaves(jax.device_get(single.rest))
-    r2 = jax.tree.leaves(jax.device_get(sharded.rest))
-    fl = [(np.asarray(x, np.float64), np.asarray(y, np.float64)) for x, y in zip(r1, r2) if np.asarray(x).dtype.kind == "f"]
-    serr = max(float(np.max(np.abs(x - y))) for x, y in fl)
-    # the same step under shard_map with an axis name: 1 pair per device, gradients / metrics /
-    # BatchNorm statistics averaged over the axis, per-pair random draws by global pair index
-    from jax.sharding import PartitionSpec as P
-    smap = getattr(jax, "shard_map", None)
-    if smap is None:
-        from jax.experimental.shard_map import shard_map as smap
-    import inspect
-    params = inspect.signature(smap).parameters
-    kw = {{"check_vma": False}} if "check_vma" in params else ({{"check_rep": False}} if "check_rep" in params else {{}})
-    mapped = jax.jit(smap(make_train_step(gd, tx, axis_name="data"), mesh=mesh, in_specs=(P(), P("data"), P()), out_specs=(P(), P()), **kw))
-    smapped, m3 = mapped(replicate(state, mesh), shard_batch(batch, mesh), jax.random.key(0))
-    g3 = [np.asarray(x) - np.asarray(y) for x, y in zip(p0, jax.tree.leaves(jax.device_get(smapped.params)))]
-    gerr3 = max(float(np.max(np.abs(x - y))) for x, y in zip(g1, g3)) / max(float(np.max(np.abs(x))) for x in g1)
-    r3 = jax.tree.leaves(jax.device_get(smapped.rest))
-    fl3 = [(np.asarray(x, np.float64), np.asarray(y, np.float64)) for x, y in zip(r1, r3) if np.asarray(x).dtype.kind == "f"]
-    serr3 = max(float(np.max(np.abs(x - y))) for x, y in fl3)
-    print(json.dumps({{"grad_rel_diff": gerr, "stats_abs_diff": serr, "loss": [float(m1["loss"]), float(m2["loss"]), float(m3["loss"])],
-                      "smap_grad_rel_diff": gerr3, "smap_stats_abs_diff": serr3}}))
-    """
-)
-
-
-def test_sharded_step_equals_single_device(tmp_path):
-    """4 virtual CPU devices, global batch of 4 pairs: the data-sharded step (jit over a mesh, and
-    shard_map with an axis name; global-batch BatchNorm)
-    gives the single-device loss, gradients (max |diff| <= 1e-3 of max |grad|; reduction order) and BatchNorm
-    statistics (<= 1e-5). Compared through a plain SGD step: after one Adam step, coordinates with
-    round-off-sized gradients would legitimately flip sign (+-lr)."""
-    script = tmp_path / "sharded.py"
-    script.write_text(SHARDED.format(repo=str(REPO), images=str(require(DATA / "natural"))))
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=1200)
-    assert p.returncode == 0, p.stderr[-3000:]
-    r = json.loads(p.stdout.strip().splitlines()[-1])
-    assert abs(r["loss"][0] - r["loss"][1]) <= 1e-5 * abs(r["loss"][0])
-    assert r["grad_rel_diff"] <= 1e-3 and r["stats_abs_diff"] <= 1e-5, r  # measured 1.8e-4 and 1.2e-7
-    # shard_map with axis_name="data": the same tolerances
-    assert abs(r["loss"][0] - r["loss"][2]) <= 1e-5 * abs(r["loss"][0]), r
-    assert r["smap_grad_rel_diff"] <= 1e-3 and r["smap_stats_abs_diff"] <= 1e-5, r
-
-
 def test_unsupported_data_kind_is_a_clear_error(tmp_path):
     """An unknown data kind and the shipped real-data recipes without their data fail with a
     message naming the problem, not deep inside."""
@@ -216,7 +146,7 @@ def test_unsupported_data_kind_is_a_clear_error(tmp_path):
 def test_homography_validation_of_the_bundled_model():
     """Validation on held-out synthetic pairs reports sane figures for the bundled model (measured
     precision@3px 0.33 with 20 matches per pair on these 6 pairs at step 5500)."""
-    from adamatcher_jax.cli import DEFAULT_MODEL
+    from adamatcher_jax.bundled import DEFAULT_MODEL
     from adamatcher_jax.convert import load_official
     from adamatcher_jax.training.loop import validate
 

@@ -43,7 +43,8 @@ class Checkpointer:
             ),
         )
         self.manager.wait_until_finished()
-        (self.directory / str(int(step)) / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True))
+        if jax.process_index() == 0:  # every process saves together; one writes the readable copy
+            (self.directory / str(int(step)) / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True))
 
     def restore(self, state_like, config: dict, step: int | None = None):
         """Restore (state, data_state, saved_config) at `step` (default latest) into the structure of

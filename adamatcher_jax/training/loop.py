@@ -8,6 +8,7 @@ state, config.json), `metrics.jsonl` (one JSON object per logged step and per va
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import sys
@@ -21,9 +22,10 @@ from flax import nnx
 from ..config import PRESETS
 from ..convert import load_official, save_npz
 from ..nn.model import AdaMatcher
+from . import distributed as dist
 from .checkpoint import Checkpointer
 from .data import SyntheticConfig, SyntheticPairs, batches, list_images
-from .step import OptimConfig, data_mesh, init_state, make_optimizer, make_train_step, replicate, shard_batch
+from .step import OptimConfig, compiled_step, data_mesh, init_state, make_optimizer, pmap_batch, pmap_replicate, shard_batch
 from .tensorboard import open_writer
 
 DEFAULTS = {
@@ -64,7 +66,11 @@ DEFAULTS = {
         "precision": "highest",
         "remat": False,
         "padding": "exclude",
-        "data_parallel": "auto",
+        # heatmap canvas of the training refinement: "largest" (one static pass) or "switch" (the
+        # smallest canvas that holds the pair's nW: less work at small scale ratios)
+        "fine_canvas": "largest",
+        "data_parallel": "auto",  # split each batch over all devices when there are several
+        "parallel": "shard_map",  # how: "shard_map" (each device its own pairs), "gspmd" or "pmap"
         "tensorboard": "auto",  # event files in RUN/tensorboard when the package is installed
     },
 }
@@ -262,42 +268,77 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
     graphdef, state = init_state(model, tx)
     ck = Checkpointer(out / "checkpoints", keep=t["keep"])
     data_state = None
+    main = dist.is_main()
+    if not main:
+        log = _quiet
     if ck.latest_step() is not None:
         state, data_state, _ = ck.restore(state, cfg)
         log(f"resumed from {ck.directory / str(ck.latest_step())} (step {int(state.step)})")
-    it = batches(build_data(cfg), t["batch_size"], num_threads=cfg["data"]["num_threads"])
+    n_proc, n_dev = jax.process_count(), jax.device_count()
+    parallel = n_dev > 1 if t["data_parallel"] == "auto" else bool(t["data_parallel"])
+    if n_proc > 1 and not parallel:
+        raise ValueError("a multi-process run is data parallel: train.data_parallel must be 'auto' or true")
+    if t["batch_size"] % (n_dev if parallel else 1):
+        raise ValueError(f"train.batch_size {t['batch_size']} must be divisible by the {n_dev} devices (or set train.data_parallel=false)")
+    local_batch = t["batch_size"] // n_proc
+    source = build_data(cfg)
+    if n_proc > 1:  # this process's pairs of every global batch
+        source = dist.ProcessShard(source, local_batch, jax.process_index(), n_proc)
+    it = batches(source, local_batch, num_threads=cfg["data"]["num_threads"])
     if data_state is not None:
         it.set_state(data_state)
     val_pairs = build_data(cfg, validation=True) if t["val_every"] else None
-    step_fn = make_train_step(graphdef, tx, precision=t["precision"], padding=t["padding"], remat=t["remat"])
-    n_dev = jax.device_count()
-    parallel = n_dev > 1 if t["data_parallel"] == "auto" else bool(t["data_parallel"])
+    mode = t["parallel"] if parallel else None
     mesh = data_mesh() if parallel else None
-    if mesh is not None:
-        state = replicate(state, mesh)
-    step_fn = jax.jit(step_fn, donate_argnums=0)
+    step_fn = compiled_step(
+        graphdef,
+        tx,
+        mesh,
+        mode=mode or "shard_map",
+        precision=t["precision"],
+        padding=t["padding"],
+        remat=t["remat"],
+        fine_canvas=t["fine_canvas"],
+    )
+    if mode == "pmap":
+        if n_proc > 1:
+            raise ValueError("train.parallel 'pmap' is single-process here; use 'shard_map' or 'gspmd' across processes")
+        state = pmap_replicate(state, n_dev)
+    elif mesh is not None:
+        state = dist.replicated(state, mesh)
+
+    def device_batch(b):
+        if mode == "pmap":
+            return pmap_batch(b, n_dev)
+        if mesh is None:
+            return b
+        return dist.global_batch(b, mesh) if n_proc > 1 else shard_batch(b, mesh)
+
+    def host_state():
+        return dist.to_host(jax.tree.map(lambda x: x[0], state) if mode == "pmap" else state)
+
     key = jax.random.key(t["seed"])
-    start = int(state.step)
+    start = int(dist.to_host(state.step).reshape(-1)[0])
     end = t["steps"] if stop_after is None else min(t["steps"], start + stop_after)
-    bar = Progress(t["steps"], start) if progress else None
+    bar = Progress(t["steps"], start) if progress and main else None
     metrics_path = out / "metrics.jsonl"
-    tb = open_writer(t["tensorboard"], out / "tensorboard", log=log)
+    tb = open_writer(t["tensorboard"], out / "tensorboard", log=log) if main else None
     last = {}
     t_last = time.time()
-    with metrics_path.open("a") as mf:
+    with open(metrics_path, "a") if main else contextlib.nullcontext() as mf:
         for s in range(start, end):
-            batch = next(it)
-            batch = shard_batch(batch, mesh) if mesh is not None else batch
+            batch = device_batch(next(it))
             state, m = step_fn(state, batch, key)
             step = s + 1
             if step % t["log_every"] == 0 or step == end:
-                m = {k: float(v) for k, v in jax.device_get(m).items()}
+                m = {k: float(np.asarray(v).reshape(-1)[0]) for k, v in dist.to_host(m).items()}
                 dt = time.time() - t_last
                 n = t["log_every"] if step % t["log_every"] == 0 else step - start
                 t_last = time.time()
                 rec = {"step": step, **m, "steps_per_s": n / dt, "pairs_per_s": n * t["batch_size"] / dt, "time": time.time()}
-                mf.write(json.dumps(rec) + "\n")
-                mf.flush()
+                if main:
+                    mf.write(json.dumps(rec) + "\n")
+                    mf.flush()
                 last = rec
                 if tb:
                     tb.scalars(step, {k: v for k, v in rec.items() if k not in ("step", "time")}, prefix="train/")
@@ -307,9 +348,9 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
                 if not np.isfinite(m["loss"]):
                     raise FloatingPointError(f"loss became {m['loss']} at step {step}; last checkpoint: {ck.latest_step()}")
             if step % t["ckpt_every"] == 0 or step == end:
-                ck.save(step, jax.device_get(state), it.get_state(), cfg)
-            if val_pairs is not None and (step % t["val_every"] == 0 or step == t["steps"]):
-                v = validate(graphdef, jax.device_get(state), val_pairs)
+                ck.save(step, host_state(), it.get_state(), cfg)  # every process takes part; arrays are written once
+            if val_pairs is not None and main and (step % t["val_every"] == 0 or step == t["steps"]):
+                v = validate(graphdef, host_state(), val_pairs)
                 mf.write(json.dumps({"step": step, "val": v, "time": time.time()}) + "\n")
                 mf.flush()
                 if tb:
@@ -320,10 +361,16 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
         sys.stderr.write("\n")
     if tb:
         tb.close()
-    final = nnx.merge(graphdef, *jax.device_get((state.params, state.rest)))
-    final.eval()
-    save_npz(final, out / "model.npz")
-    return {"step": int(state.step), "last": last, "weights": str(out / "model.npz")}
+    hs = host_state()
+    if main:
+        final = nnx.merge(graphdef, hs.params, hs.rest)
+        final.eval()
+        save_npz(final, out / "model.npz")
+    return {"step": int(hs.step), "last": last, "weights": str(out / "model.npz"), "processes": n_proc, "devices": n_dev}
+
+
+def _quiet(*_a, **_k):
+    pass
 
 
 def load_trained(path):

@@ -92,7 +92,14 @@ def _set_bn_axis(model, axis_name):
 
 
 def make_train_step(
-    graphdef, tx, *, precision: str = "highest", axis_name: str | None = None, padding: str = "exclude", remat: bool = False
+    graphdef,
+    tx,
+    *,
+    precision: str = "highest",
+    axis_name: str | None = None,
+    padding: str = "exclude",
+    remat: bool = False,
+    fine_canvas: str = "largest",
 ):
     """Returns step(state, batch, key) -> (state, metrics). Pure; jit it (or shard_map / pmap it
     with `axis_name`). `key` is folded with the step so a resumed run draws the same numbers."""
@@ -107,7 +114,7 @@ def make_train_step(
         offset = 0 if axis_name is None else jax.lax.axis_index(axis_name) * batch["image0"].shape[0]
 
         def loss_fn(m):
-            return training_loss(m, batch, k, padding=padding, remat=remat, pair_offset=offset)
+            return training_loss(m, batch, k, padding=padding, remat=remat, pair_offset=offset, fine_canvas=fine_canvas)
 
         with jax.default_matmul_precision(precision):
             (loss, aux), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
@@ -146,3 +153,63 @@ def shard_batch(batch: dict, mesh, axis: str = "data") -> dict:
 
 def replicate(tree, mesh):
     return jax.device_put(tree, NamedSharding(mesh, P()))
+
+
+PARALLEL_MODES = ("shard_map", "gspmd", "pmap")
+
+
+def _shard_map():
+    smap = getattr(jax, "shard_map", None)
+    if smap is None:  # jax < 0.7
+        from jax.experimental.shard_map import shard_map as smap
+    import inspect
+
+    params = inspect.signature(smap).parameters
+    # the step's outputs are replicated by its pmeans; skip the replication check (it cannot see
+    # through the BatchNorm statistics' running averages)
+    kw = {"check_vma": False} if "check_vma" in params else ({"check_rep": False} if "check_rep" in params else {})
+    return smap, kw
+
+
+def compiled_step(graphdef, tx, mesh=None, *, mode: str = "shard_map", axis: str = "data", donate: bool = True, **step_kw):
+    """The jitted training step for one device (mesh None) or data parallel over `mesh`.
+
+    mode "shard_map": every device runs the per-pair work of its own pairs (the step built with
+    `axis_name`; gradients, metrics and BatchNorm statistics averaged over the axis) -- on a CPU
+    this is what runs the pairs on different cores at the same time. "gspmd": `jax.jit` of the
+    global-batch step with the batch sharded, XLA's partitioner decides. "pmap": `jax.pmap` over
+    the local devices (the batch gets a leading device axis; `pmap_batch` / `unreplicate`).
+    Returns step(state, batch, key) -> (state, metrics).
+    """
+    donate_args = (0,) if donate else ()
+    if mesh is None:
+        return jax.jit(make_train_step(graphdef, tx, **step_kw), donate_argnums=donate_args)
+    if mode == "gspmd":
+        return jax.jit(make_train_step(graphdef, tx, **step_kw), donate_argnums=donate_args)
+    if mode == "shard_map":
+        smap, kw = _shard_map()
+        fn = smap(
+            make_train_step(graphdef, tx, axis_name=axis, **step_kw), mesh=mesh, in_specs=(P(), P(axis), P()), out_specs=(P(), P()), **kw
+        )
+        return jax.jit(fn, donate_argnums=donate_args)
+    if mode == "pmap":
+        return jax.pmap(
+            make_train_step(graphdef, tx, axis_name=axis, **step_kw), axis_name=axis, in_axes=(0, 0, None), donate_argnums=donate_args
+        )
+    raise ValueError(f"train.parallel must be one of {', '.join(PARALLEL_MODES)}, got {mode!r}")
+
+
+def pmap_batch(batch: dict, n: int) -> dict:
+    """[B, ...] host arrays -> [n, B / n, ...] for `jax.pmap`."""
+    out = {}
+    for k, v in batch.items():
+        v = np.asarray(v)
+        if v.shape[0] % n:
+            raise ValueError(f"batch['{k}'] has {v.shape[0]} pairs, not divisible by the {n} devices")
+        out[k] = v.reshape(n, v.shape[0] // n, *v.shape[1:])
+    return out
+
+
+def pmap_replicate(tree, n: int):
+    """A copy of `tree` per device along a new leading axis (the state layout of `jax.pmap`)."""
+    return jax.tree.map(lambda x: np.stack([np.asarray(x)] * n), tree)

@@ -1,0 +1,178 @@
+"""Data parallelism: the sharded steps (GSPMD jit, shard_map, pmap) equal the single-device step,
+and a 2-process `jax.distributed` run equals one process holding both devices, resume included.
+
+Each check runs in a fresh process with 2 virtual CPU devices (global batch of 2 pairs, tiny
+preset); compiled steps are shared between them through the persistent compilation cache.
+"""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from .conftest import DATA, REPO, require
+
+pytestmark = pytest.mark.slow
+
+TWO_DEVICES = "--xla_force_host_platform_device_count=2"
+
+COMMON = """
+import json, sys
+import jax, numpy as np, optax
+from flax import nnx
+sys.path.insert(0, {repo!r})
+from adamatcher_jax import AdaMatcher, tiny
+from adamatcher_jax.training.data import SyntheticPairs, SyntheticConfig, batches, list_images
+from adamatcher_jax.training.step import compiled_step, data_mesh, init_state, pmap_batch, pmap_replicate, replicate, shard_batch
+assert jax.device_count() == 2
+batch = next(batches(SyntheticPairs(list_images({images!r}), SyntheticConfig(size=256), seed=0), 2, num_threads=1))
+tx = optax.sgd(1.0)  # linear update: new params = params - grad, so parameters compare gradients
+gd, state = init_state(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), tx)
+p0 = [np.asarray(x) for x in jax.tree.leaves(state.params)]
+key = jax.random.key(0)
+single, m1 = compiled_step(gd, tx, None, donate=False)(state, batch, key)  # one device
+g1 = [x - np.asarray(y) for x, y in zip(p0, jax.tree.leaves(jax.device_get(single.params)))]
+r1 = [np.asarray(x, np.float64) for x in jax.tree.leaves(jax.device_get(single.rest)) if np.asarray(x).dtype.kind == "f"]
+mesh = data_mesh()
+res = {{}}
+
+def compare(name, new, m, lead=False):
+    new = jax.device_get(new)
+    pick = (lambda x: np.asarray(x)[0]) if lead else np.asarray
+    g = [x - pick(y) for x, y in zip(p0, jax.tree.leaves(new.params))]
+    r = [pick(x).astype(np.float64) for x in jax.tree.leaves(new.rest) if pick(x).dtype.kind == "f"]
+    res[name] = {{
+        "loss": [float(m1["loss"]), float(np.asarray(m["loss"]).reshape(-1)[0])],
+        "grad_rel_diff": max(float(np.max(np.abs(a - b))) for a, b in zip(g1, g)) / max(float(np.max(np.abs(a))) for a in g1),
+        "stats_abs_diff": max(float(np.max(np.abs(a - b))) for a, b in zip(r1, r)),
+    }}
+"""
+
+GSPMD = """
+new, m = compiled_step(gd, tx, mesh, mode="gspmd", donate=False)(replicate(state, mesh), shard_batch(batch, mesh), key)
+compare("gspmd", new, m)
+print(json.dumps(res))
+"""
+
+MAPPED = """
+new, m = compiled_step(gd, tx, mesh, mode="shard_map", donate=False)(replicate(state, mesh), shard_batch(batch, mesh), key)
+compare("shard_map", new, m)
+stacked = pmap_replicate(state, 2)
+new, m = compiled_step(gd, tx, mesh, mode="pmap", donate=False)(stacked, pmap_batch(batch, 2), key)
+compare("pmap", new, m, lead=True)
+print(json.dumps(res))
+"""
+
+
+def _run(body, tmp_path):
+    script = tmp_path / "parallel.py"
+    script.write_text(COMMON.format(repo=str(REPO), images=str(require(DATA / "natural"))) + textwrap.dedent(body))
+    env = dict(os.environ, XLA_FLAGS=TWO_DEVICES)
+    p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def _check(r):
+    """Loss within 1e-5 relative; gradients within 1e-3 of max |grad| (reduction order; measured
+    ~2e-4); BatchNorm statistics (global-batch) within 1e-5. Compared through a plain SGD step:
+    after an Adam step, round-off-sized gradients would legitimately flip sign (+- lr)."""
+    a, b = r["loss"]
+    assert abs(a - b) <= 1e-5 * abs(a), r
+    assert r["grad_rel_diff"] <= 1e-3 and r["stats_abs_diff"] <= 1e-5, r
+
+
+def test_gspmd_step_equals_single_device(tmp_path):
+    _check(_run(GSPMD, tmp_path)["gspmd"])
+
+
+def test_shard_map_and_pmap_steps_equal_single_device(tmp_path):
+    """The `axis_name` step (gradients, metrics and BatchNorm statistics averaged over the axis;
+    per-pair random draws by global pair index) under shard_map and under jax.pmap."""
+    r = _run(MAPPED, tmp_path)
+    _check(r["shard_map"])
+    _check(r["pmap"])
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _train(out, steps, *, processes=1, extra=()):
+    """train.py on the smoke config with a global batch of 2 pairs: one process with 2 devices, or
+    `processes` processes with 1 device each talking through jax.distributed on localhost."""
+    images = str(require(DATA / "natural"))
+    args = [
+        sys.executable,
+        str(REPO / "train.py"),
+        "--config",
+        str(REPO / "configs" / "tiny_smoke.json"),
+        "--out",
+        str(out),
+        "--no-progress",
+        "--set",
+        f'data.images=["{images}"]',
+        f"train.steps={steps}",
+        "train.batch_size=2",
+        "train.ckpt_every=2",
+        *extra,
+    ]
+    if processes == 1:
+        p = subprocess.run(args, capture_output=True, text=True, env=dict(os.environ, XLA_FLAGS=TWO_DEVICES))
+        assert p.returncode == 0, p.stderr[-3000:]
+        return
+    port = _free_port()
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    procs = [
+        subprocess.Popen(
+            args + ["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(processes), "--process-id", str(i)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        for i in range(processes)
+    ]
+    outs = [p.communicate() for p in procs]
+    for p, (_, e) in zip(procs, outs):
+        assert p.returncode == 0, e[-3000:]
+
+
+def _losses(run):
+    return [json.loads(x)["loss"] for x in (run / "metrics.jsonl").read_text().splitlines() if '"loss"' in x]
+
+
+def _params(run):
+    with np.load(run / "model.npz") as z:
+        return {k: z[k] for k in z.files if z[k].dtype.kind == "f"}
+
+
+def test_two_processes_equal_one_process_with_two_devices(tmp_path):
+    """2 processes (1 CPU device each, gloo collectives) train 2 steps of a global batch of 2
+    pairs, each reading its own pair of every batch; one process holding both devices does the
+    same. Then the 2-process run resumes from its checkpoint to step 4: the same as 4 straight steps."""
+    one, two = tmp_path / "one", tmp_path / "two"
+
+    def same_params():
+        pa, pb = _params(one), _params(two)
+        assert pa.keys() == pb.keys()
+        top = max(float(np.max(np.abs(v))) for v in pa.values())
+        assert max(float(np.max(np.abs(pa[k] - pb[k]))) for k in pa) <= 1e-5 * top
+
+    _train(one, 2)
+    _train(two, 2, processes=2)
+    assert len(_losses(one)) == 2
+    np.testing.assert_allclose(_losses(two), _losses(one), rtol=1e-5)
+    same_params()
+    _train(one, 4)  # both resume at step 2 from their checkpoints (restored by every process)
+    _train(two, 4, processes=2)
+    assert len(_losses(two)) == 4
+    np.testing.assert_allclose(_losses(two), _losses(one), rtol=1e-5)
+    same_params()
