@@ -46,7 +46,6 @@ def parse(argv=None):
     ap.add_argument("--bf16", action="store_true", help="compute_dtype bfloat16")
     ap.add_argument("--remat", action="store_true", help="rematerialise backbone + per-pair stages")
     ap.add_argument("--parallel", default="shard_map", choices=["shard_map", "gspmd"], help="multi-device step (train.parallel)")
-    ap.add_argument("--fine-canvas", default="largest", choices=["largest", "switch"], help="train.fine_canvas")
     ap.add_argument("--compile-only", action="store_true", help="compile the step and report its cost and memory; do not run it")
     ap.add_argument("--no-stages", action="store_true", help="only the whole step (faster)")
     ap.add_argument("--out", default=None, help="JSON path (default benchmarks/results/...)")
@@ -151,7 +150,6 @@ def main(argv=None) -> int:
         "jax": jax.__version__,
         "compute_dtype": cfg.compute_dtype,
         "remat": a.remat,
-        "fine_canvas": a.fine_canvas,
         "parallel": a.parallel if n_dev > 1 else None,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "matmul_gflops": rate,
@@ -163,7 +161,7 @@ def main(argv=None) -> int:
     res["ms"]["host_to_device"] = _median_ms(lambda: put(host), a.repeats)
     batch = put(host)
 
-    step = compiled_step(gd, tx, mesh, mode=a.parallel, remat=a.remat, fine_canvas=a.fine_canvas)
+    step = compiled_step(gd, tx, mesh, mode=a.parallel, remat=a.remat)
     st = replicate(state, mesh) if mesh is not None else jax.tree.map(lambda x: x.copy(), state)  # donated
     t = time.perf_counter()
     compiled = step.lower(st, batch, key).compile()
@@ -206,11 +204,11 @@ def main(argv=None) -> int:
         params, rest = state.params, state.rest
 
         def loss_of(p, r, b, k):  # the step's precision: "highest", set for the process below
-            return training_loss(nnx.merge(gd, p, r), b, k, remat=a.remat, fine_canvas=a.fine_canvas)[0]
+            return training_loss(nnx.merge(gd, p, r), b, k, remat=a.remat)[0]
 
         def value_and_grads(p, r, b, k):  # as the step differentiates: nnx.value_and_grad of the model
             def loss(m):
-                return training_loss(m, b, k, remat=a.remat, fine_canvas=a.fine_canvas)[0]
+                return training_loss(m, b, k, remat=a.remat)[0]
 
             return nnx.value_and_grad(loss)(nnx.merge(gd, p, r))
 

@@ -51,17 +51,6 @@ class FineIntermediates(NamedTuple):
     heatmap: jax.Array
 
 
-def _conv3x3_im2col(layer: nnx.Conv, x):
-    """`layer` (3x3, stride 1, padding 1, with bias) on x [K, H, W, C] as one matmul of shifted copies."""
-    k, h, w, c = x.shape
-    kernel, bias = layer.kernel[...], layer.bias[...]
-    if layer.dtype is not None:
-        x, kernel, bias = x.astype(layer.dtype), kernel.astype(layer.dtype), bias.astype(layer.dtype)
-    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
-    cols = jnp.concatenate([xp[:, dy : dy + h, dx : dx + w, :] for dy in range(3) for dx in range(3)], axis=-1)
-    return cols @ kernel.reshape(9 * c, -1) + bias
-
-
 class FeatureAttention(nnx.Module):
     def __init__(self, d: int, nhead: int, *, rngs: nnx.Rngs):
         self.layers = nnx.List([EncoderLayer(d, nhead, rngs=rngs), EncoderLayer(d, nhead, rngs=rngs)])
@@ -76,14 +65,9 @@ class FineModule(nnx.Module):
         self.heatmap_conv_1 = GroupNorm(groups, d)
         self.heatmap_conv_3 = conv(d, 1, 1, bias=True, rngs=rngs)
 
-    def head(self, sim, mask, *, im2col: bool = False):
-        """Heatmap logits [K, c, c] from correlation maps [K, c, c, C] (mask: valid region).
-
-        im2col: the 3x3 convolution as nine shifted copies and one matmul (the same sums in
-        another order). Its reverse pass has no convolution, which XLA CPU runs ~7x slower inside
-        the canvas `lax.switch` than outside it; the training path uses it.
-        """
-        h = _conv3x3_im2col(self.heatmap_conv_0, sim) if im2col else self.heatmap_conv_0(sim)
+    def head(self, sim, mask):
+        """Heatmap logits [K, c, c] from correlation maps [K, c, c, C] (mask: valid region)."""
+        h = self.heatmap_conv_0(sim)
         h = jax.nn.relu(self.heatmap_conv_1(h, mask))
         return self.heatmap_conv_3(h)[..., 0]
 
@@ -114,11 +98,10 @@ class FineModule(nnx.Module):
         o = ca(o, q)  # sequential: uses the updated query
         return (q_self, o_self), (q, o)
 
-    def chunk(self, f2_0, f2_1, y0, y1, cell0, cell1, w0, w1, direction, nw, canvas: int, im2col: bool = False):
+    def chunk(self, f2_0, f2_1, y0, y1, cell0, cell1, w0, w1, direction, nw, canvas: int):
         _, (q, o) = self.windows(f2_0, f2_1, y0, y1, cell0, cell1, w0, w1, direction)
         _, (q, o) = self.attend(q, o)
-        head = (lambda sim, mask: self.head(sim, mask, im2col=True)) if im2col else self.head
-        rel, std, *_ = R.heatmap_expectation(head, o, q[:, (R.WINDOW**2) // 2], nw, canvas)
+        rel, std, *_ = R.heatmap_expectation(self.head, o, q[:, (R.WINDOW**2) // 2], nw, canvas)
         return rel, std
 
     def intermediates(self, f2_0, f2_1, y0, y1, cell0, cell1, w0, w1, direction, nw, canvas: int):
@@ -147,7 +130,6 @@ class FineModule(nnx.Module):
         canvas_sizes,
         chunk: int,
         differentiable: bool = False,
-        switch_canvas: bool = False,
     ) -> FineOutput:
         """Refine K slots. Slots [0, num_valid) must hold the valid matches (invalid ones follow).
 
@@ -187,17 +169,11 @@ class FineModule(nnx.Module):
 
             return run
 
-        if differentiable and not switch_canvas:
-            # One static pass on the largest canvas (exact for every nW, masked).
-            rel, std = self.chunk(*args, c0, c1, w0, w1, direction, nw, canvas_sizes[-1])
-            return FineOutput(rel[:k], std[:k])
         if differentiable:
-            # The smallest canvas that holds nW, every slot in one pass; the head's 3x3 convolution
-            # as a matmul, whose reverse pass is fast inside the switch (a convolution's is not).
-            def static(canvas):
-                return lambda: self.chunk(*args, c0, c1, w0, w1, direction, nw, canvas, im2col=True)
-
-            rel, std = jax.lax.switch(R.canvas_index(nw, canvas_sizes), [static(c) for c in canvas_sizes])
+            # One static pass on the largest canvas (exact for every nW, masked). The reverse pass of
+            # a lax.switch over the canvases measured ~9x slower than this single branch on CPU
+            # (tiny preset, 307 rows at nW = 15: 3.9 s vs 0.44 s), so training does not switch.
+            rel, std = self.chunk(*args, c0, c1, w0, w1, direction, nw, canvas_sizes[-1])
             return FineOutput(rel[:k], std[:k])
         branches = [branch(c) for c in canvas_sizes]
         idx = R.canvas_index(nw, canvas_sizes)

@@ -132,11 +132,8 @@ class PairOutputs(NamedTuple):
     num_proposals: jax.Array
 
 
-def pair_forward(
-    model, f8_0, f2_0, f8_1, f2_1, mask0, mask1, gt: GroundTruth, key, n_rows: int, fine_canvas: str = "largest"
-) -> PairOutputs:
-    """Everything after the backbone for one pair in training mode. fine_canvas: "largest" (one
-    static canvas) or "switch" (the smallest canvas holding nW; see `FineModule.refine`)."""
+def pair_forward(model, f8_0, f2_0, f8_1, f2_1, mask0, mask1, gt: GroundTruth, key, n_rows: int) -> PairOutputs:
+    """Everything after the backbone for one pair in training mode."""
     cfg = model.cfg
     (H0, W0), (H1, W1) = mask0.shape, mask1.shape
     hw0, hw1 = (H0 // 8, W0 // 8), (H1 // 8, W1 // 8)
@@ -191,7 +188,6 @@ def pair_forward(
         canvas_sizes=cfg.fine_canvas_sizes,
         chunk=cfg.fine_chunk,
         differentiable=True,
-        switch_canvas=fine_canvas == "switch",
     )
     w_o = jnp.where(d1, hw0[1], hw1[1])
     centre = 4.0 * jnp.stack([partner % w_o, partner // w_o], -1).astype(jnp.float32)
@@ -261,10 +257,7 @@ def check_batch(batch: dict):
             raise ValueError(f"batch['{k}'] must have shape {shape}, got {tuple(batch[k].shape)}")
 
 
-FINE_CANVAS = ("largest", "switch")
-
-
-def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: bool = False, pair_offset=0, fine_canvas: str = "largest"):
+def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: bool = False, pair_offset=0):
     """Mean official loss over the pairs of `batch` in training mode, and per-pair diagnostics.
 
     model: `AdaMatcher` in training mode (`model.train()`: BatchNorm batch statistics are used
@@ -274,16 +267,12 @@ def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: b
     only) or depth0/depth1/K0/K1/T_0to1 (+ T_1to0, size0/size1) per pair.
     Returns (loss, aux) with aux['terms'] (each [B]) and aux['direction'], aux['scale'], ...
     remat: recompute the backbone and the per-pair stages in the backward pass (less memory).
-    fine_canvas: "largest" refines every row on the largest heatmap canvas; "switch" on the smallest
-    canvas that holds the pair's nW (less work at small scales; the same values up to summation order).
     pair_offset: global index of this batch's first pair. Pair i draws its random numbers from
     fold_in(key, pair_offset + i), so a batch split over devices (shard_map / pmap) draws exactly
     what the whole batch draws on one device.
     Matmul precision: call under `jax.default_matmul_precision(model.cfg.precision)` (the training
     step does); setting it here would put NNX's BatchNorm update in another trace context.
     """
-    if fine_canvas not in FINE_CANVAS:
-        raise ValueError(f"fine_canvas must be one of {FINE_CANVAS}, got {fine_canvas!r}")
     check_batch(batch)
     im0 = batch["image0"].astype(jnp.float32)
     im1 = batch["image1"].astype(jnp.float32)
@@ -307,7 +296,7 @@ def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: b
 
     def one(xs):
         a, b_, c_, d, m0, m1, s0, s1, gt, k = xs
-        out = pair_forward(model, a, b_, c_, d, m0, m1, gt, k, n_rows, fine_canvas)
+        out = pair_forward(model, a, b_, c_, d, m0, m1, gt, k, n_rows)
         total, terms = adamatcher_loss(
             out.cas0, out.cas1, out.p0, out.p1, out.rows, gt, out.has_patches, m0[::8, ::8], m1[::8, ::8], s0, s1
         )

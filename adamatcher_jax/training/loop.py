@@ -66,9 +66,6 @@ DEFAULTS = {
         "precision": "highest",
         "remat": False,
         "padding": "exclude",
-        # heatmap canvas of the training refinement: "largest" (one static pass) or "switch" (the
-        # smallest canvas that holds the pair's nW: less work at small scale ratios)
-        "fine_canvas": "largest",
         "data_parallel": "auto",  # split each batch over all devices when there are several
         "parallel": "shard_map",  # how: "shard_map" (each device its own pairs), "gspmd" or "pmap"
         "tensorboard": "auto",  # event files in RUN/tensorboard when the package is installed
@@ -298,7 +295,6 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
         precision=t["precision"],
         padding=t["padding"],
         remat=t["remat"],
-        fine_canvas=t["fine_canvas"],
     )
     if mode == "pmap":
         if n_proc > 1:

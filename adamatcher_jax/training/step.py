@@ -99,7 +99,6 @@ def make_train_step(
     axis_name: str | None = None,
     padding: str = "exclude",
     remat: bool = False,
-    fine_canvas: str = "largest",
 ):
     """Returns step(state, batch, key) -> (state, metrics). Pure; jit it (or shard_map / pmap it
     with `axis_name`). `key` is folded with the step so a resumed run draws the same numbers."""
@@ -114,7 +113,7 @@ def make_train_step(
         offset = 0 if axis_name is None else jax.lax.axis_index(axis_name) * batch["image0"].shape[0]
 
         def loss_fn(m):
-            return training_loss(m, batch, k, padding=padding, remat=remat, pair_offset=offset, fine_canvas=fine_canvas)
+            return training_loss(m, batch, k, padding=padding, remat=remat, pair_offset=offset)
 
         with jax.default_matmul_precision(precision):
             (loss, aux), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
