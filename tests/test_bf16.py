@@ -70,7 +70,7 @@ def test_bf16_training_step():
     losses = []
     for dt in ("float32", "bfloat16"):
         gd, st = init_state(AdaMatcher(tiny(compute_dtype=dt), rngs=nnx.Rngs(0)), tx)
-        step = jax.jit(make_train_step(gd, tx))
+        step = jax.jit(make_train_step(gd, tx), donate_argnums=0)  # float32: the compiled step of test_training
         new, m = step(st, pair, jax.random.key(0))
         assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(new.params))
         assert np.isfinite(float(m["loss"])) and float(m["grad_norm"]) > 0

@@ -154,25 +154,36 @@ def _params(run):
         return {k: z[k] for k in z.files if z[k].dtype.kind == "f"}
 
 
-def test_two_processes_equal_one_process_with_two_devices(tmp_path):
-    """2 processes (1 CPU device each, gloo collectives) train 2 steps of a global batch of 2
-    pairs, each reading its own pair of every batch; one process holding both devices does the
-    same. Then the 2-process run resumes from its checkpoint to step 4: the same as 4 straight steps."""
-    one, two = tmp_path / "one", tmp_path / "two"
+def _same_params(a, b):
+    pa, pb = _params(a), _params(b)
+    assert pa.keys() == pb.keys()
+    top = max(float(np.max(np.abs(v))) for v in pa.values())
+    assert max(float(np.max(np.abs(pa[k] - pb[k]))) for k in pa) <= 1e-5 * top
 
-    def same_params():
-        pa, pb = _params(one), _params(two)
-        assert pa.keys() == pb.keys()
-        top = max(float(np.max(np.abs(v))) for v in pa.values())
-        assert max(float(np.max(np.abs(pa[k] - pb[k]))) for k in pa) <= 1e-5 * top
 
+@pytest.fixture(scope="module")
+def two_step_runs(tmp_path_factory):
+    """2 steps of a global batch of 2 pairs: one process holding both devices, and 2 processes
+    (1 CPU device each, gloo collectives) each reading its own pair of every batch."""
+    one, two = tmp_path_factory.mktemp("one"), tmp_path_factory.mktemp("two")
     _train(one, 2)
     _train(two, 2, processes=2)
+    return one, two
+
+
+def test_two_processes_equal_one_process_with_two_devices(two_step_runs):
+    one, two = two_step_runs
     assert len(_losses(one)) == 2
     np.testing.assert_allclose(_losses(two), _losses(one), rtol=1e-5)
-    same_params()
-    _train(one, 4)  # both resume at step 2 from their checkpoints (restored by every process)
+    _same_params(one, two)
+
+
+def test_two_process_run_resumes_the_same_stream(two_step_runs):
+    """Both runs resume at step 2 from their checkpoints (restored by every process; the data
+    iterator state is the same on both processes) and continue to step 4 identically."""
+    one, two = two_step_runs
+    _train(one, 4)
     _train(two, 4, processes=2)
     assert len(_losses(two)) == 4
     np.testing.assert_allclose(_losses(two), _losses(one), rtol=1e-5)
-    same_params()
+    _same_params(one, two)
