@@ -31,18 +31,6 @@ def _describe_weights(args) -> str:
     return f"the bundled model ({rel})"
 
 
-def _resize(v: str):
-    if v.lower() == "none":
-        return None
-    try:
-        n = int(v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--resize takes a longest side in pixels or 'none', got {v!r}") from None
-    if n < 32:
-        raise argparse.ArgumentTypeError(f"--resize must be at least 32 (the model works on 1/32 patches), got {n}")
-    return n
-
-
 def _positive(flag: str):
     def parse(v: str) -> int:
         try:
@@ -54,6 +42,18 @@ def _positive(flag: str):
         return n
 
     return parse
+
+
+def _resize(v: str):
+    if v.lower() == "none":
+        return None
+    try:
+        n = _positive("--resize")(v)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"--resize takes a longest side in pixels or 'none', got {v!r}") from None
+    if n < 32:
+        raise argparse.ArgumentTypeError(f"--resize must be at least 32 (the model works on 1/32 patches), got {n}")
+    return n
 
 
 def _check_writable(path: str | None, what: str):

@@ -154,36 +154,53 @@ def _params(run):
         return {k: z[k] for k in z.files if z[k].dtype.kind == "f"}
 
 
-def _same_params(a, b):
-    pa, pb = _params(a), _params(b)
+def _same_params(pa, pb):
     assert pa.keys() == pb.keys()
     top = max(float(np.max(np.abs(v))) for v in pa.values())
     assert max(float(np.max(np.abs(pa[k] - pb[k]))) for k in pa) <= 1e-5 * top
 
 
+def _params_at(run, step):
+    """Parameters (official names) of a run's checkpoint at `step`."""
+    from flax import nnx
+
+    from adamatcher_jax.convert import export_official
+    from adamatcher_jax.nn.model import AdaMatcher
+    from adamatcher_jax.training.checkpoint import Checkpointer
+    from adamatcher_jax.training.loop import model_config
+    from adamatcher_jax.training.step import OptimConfig, init_state, make_optimizer
+
+    cfg = json.loads((run / "checkpoints" / str(step) / "config.json").read_text())  # the resolved config
+    tx = make_optimizer(OptimConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg["optim"].items()}))
+    gd, like = init_state(AdaMatcher(model_config(cfg), rngs=nnx.Rngs(0)), tx)
+    state, _, _ = Checkpointer(run / "checkpoints").restore(like, cfg, step=step)
+    model = nnx.merge(gd, state.params, state.rest)
+    return {k: v for k, v in export_official(model).items() if v.dtype.kind == "f"}
+
+
 @pytest.fixture(scope="module")
-def two_step_runs(tmp_path_factory):
-    """2 steps of a global batch of 2 pairs: one process holding both devices, and 2 processes
-    (1 CPU device each, gloo collectives) each reading its own pair of every batch."""
+def runs(tmp_path_factory):
+    """A global batch of 2 pairs: 4 steps of one process holding both devices (checkpoints at 2
+    and 4), and 2 steps of 2 processes (1 CPU device each, gloo collectives) each reading its own
+    pair of every batch."""
     one, two = tmp_path_factory.mktemp("one"), tmp_path_factory.mktemp("two")
-    _train(one, 2)
+    _train(one, 4)
     _train(two, 2, processes=2)
     return one, two
 
 
-def test_two_processes_equal_one_process_with_two_devices(two_step_runs):
-    one, two = two_step_runs
-    assert len(_losses(one)) == 2
-    np.testing.assert_allclose(_losses(two), _losses(one), rtol=1e-5)
-    _same_params(one, two)
+def test_two_processes_equal_one_process_with_two_devices(runs):
+    one, two = runs
+    assert len(_losses(one)) == 4 and len(_losses(two)) == 2
+    np.testing.assert_allclose(_losses(two), _losses(one)[:2], rtol=1e-5)
+    _same_params(_params_at(one, 2), _params(two))
 
 
-def test_two_process_run_resumes_the_same_stream(two_step_runs):
-    """Both runs resume at step 2 from their checkpoints (restored by every process; the data
-    iterator state is the same on both processes) and continue to step 4 identically."""
-    one, two = two_step_runs
-    _train(one, 4)
+def test_two_process_run_resumes_the_same_stream(runs):
+    """The 2-process run resumes at step 2 from its checkpoint (restored by every process; the
+    data iterator state is the same on both) and continues exactly as the straight run."""
+    one, two = runs
     _train(two, 4, processes=2)
     assert len(_losses(two)) == 4
     np.testing.assert_allclose(_losses(two), _losses(one), rtol=1e-5)
-    _same_params(one, two)
+    _same_params(_params(one), _params(two))
