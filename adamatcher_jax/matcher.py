@@ -110,9 +110,6 @@ class Matcher:
         rgb1 = io.as_rgb_uint8(image1, "image1")
         return rgb0, rgb1, io.prepare(rgb0, resize, square=square), io.prepare(rgb1, resize, square=square)
 
-    def is_compiled(self, p0: io.PreparedImage, p1: io.PreparedImage) -> bool:
-        return self._key(p0, p1) in self._compiled
-
     @staticmethod
     def _key(p0, p1):
         return p0.image.shape, p1.image.shape
@@ -140,7 +137,7 @@ class Matcher:
         """Match two images (paths, or RGB arrays uint8 / float in [0, 1]). `resize`: longest side
         of the model input (None: pad only); `square`: pad to a square (the MegaDepth protocol).
         `log`: a callable that receives progress lines (e.g. print) when it compiles."""
-        rgb0, rgb1, p0, p1 = self.prepare(image0, image1, resize=resize, square=square)
+        _, _, p0, p1 = self.prepare(image0, image1, resize=resize, square=square)
         return self.match_prepared(p0, p1, log=log)
 
     def match_prepared(self, p0: io.PreparedImage, p1: io.PreparedImage, *, log=None) -> MatchResult:

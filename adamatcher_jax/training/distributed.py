@@ -6,8 +6,8 @@ training step is one SPMD program over a mesh of all of them. What differs per p
   batch of n * b pairs (`ProcessShard`), so the processes together see exactly the stream one
   process would read, and the data-iterator state (`next_index` in local pairs) is the same on
   every process -- one checkpoint resumes them all;
-* host <-> device transfers: a process only touches its own devices (`global_batch`,
-  `replicated`, `to_host`).
+* host <-> device transfers: a process only touches its own devices (`step.shard_batch`,
+  `step.replicate` work across processes; `to_host` reads replicated arrays back).
 Checkpoints are written by all processes together (orbax coordinates them; arrays are written
 once) and restored by all; logs, TensorBoard and model.npz by process 0 only.
 
@@ -22,8 +22,6 @@ import os
 
 import jax
 import numpy as np
-from jax.sharding import NamedSharding
-from jax.sharding import PartitionSpec as P
 
 ENV = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
 
@@ -82,31 +80,6 @@ class ProcessShard:
 
     def __repr__(self):
         return f"ProcessShard({self.source!r}, batch {self.b}, process {self.p} of {self.n})"
-
-
-def global_batch(local: dict, mesh, axis: str = "data") -> dict:
-    """This process's local batch -> global arrays sharded along the batch axis of `mesh`."""
-    n_local = len(mesh.local_devices)
-    out = {}
-    for k, v in local.items():
-        v = np.asarray(v)
-        if v.shape[0] % n_local:
-            raise ValueError(f"batch['{k}'] has {v.shape[0]} pairs on this process, not divisible by its {n_local} devices")
-        out[k] = jax.make_array_from_process_local_data(NamedSharding(mesh, P(axis)), v)
-    return out
-
-
-def replicated(tree, mesh):
-    """A host pytree (the same on every process) -> global arrays replicated over `mesh`."""
-    sharding = NamedSharding(mesh, P())
-
-    def put(x):
-        x = np.asarray(x) if not isinstance(x, jax.Array) or x.is_fully_addressable else x
-        if isinstance(x, jax.Array):
-            return x
-        return jax.make_array_from_callback(x.shape, sharding, lambda idx, x=x: x[idx])
-
-    return jax.tree.map(put, tree)
 
 
 def to_host(tree):

@@ -25,7 +25,7 @@ from ..nn.model import AdaMatcher
 from . import distributed as dist
 from .checkpoint import Checkpointer
 from .data import SyntheticConfig, SyntheticPairs, batches, list_images
-from .step import OptimConfig, compiled_step, data_mesh, init_state, make_optimizer, pmap_batch, pmap_replicate, shard_batch
+from .step import OptimConfig, compiled_step, data_mesh, init_state, make_optimizer, pmap_batch, pmap_replicate, replicate, shard_batch
 from .tensorboard import open_writer
 
 DEFAULTS = {
@@ -301,14 +301,14 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
             raise ValueError("train.parallel 'pmap' is single-process here; use 'shard_map' or 'gspmd' across processes")
         state = pmap_replicate(state, n_dev)
     elif mesh is not None:
-        state = dist.replicated(state, mesh)
+        state = replicate(state, mesh)
 
     def device_batch(b):
         if mode == "pmap":
             return pmap_batch(b, n_dev)
         if mesh is None:
             return b
-        return dist.global_batch(b, mesh) if n_proc > 1 else shard_batch(b, mesh)
+        return shard_batch(b, mesh)
 
     def host_state():
         return dist.to_host(jax.tree.map(lambda x: x[0], state) if mode == "pmap" else state)

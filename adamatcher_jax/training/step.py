@@ -139,19 +139,31 @@ def data_mesh(devices=None, axis: str = "data"):
 
 
 def shard_batch(batch: dict, mesh, axis: str = "data") -> dict:
-    """Place a host batch on the mesh, split along the batch axis (which must divide evenly)."""
-    n = mesh.devices.size
+    """This process's host batch -> global arrays split along the batch axis of `mesh`.
+
+    One process: the whole batch, split over the devices. Several processes (jax.distributed):
+    each passes its own pairs, which go to its own devices (`make_array_from_process_local_data`).
+    """
+    n = len(mesh.local_devices)
     out = {}
     for k, v in batch.items():
         v = np.asarray(v)
         if v.shape[0] % n:
-            raise ValueError(f"batch['{k}'] has {v.shape[0]} pairs, not divisible by the {n} devices of the mesh")
-        out[k] = jax.device_put(v, NamedSharding(mesh, P(axis)))
+            raise ValueError(f"batch['{k}'] has {v.shape[0]} pairs, not divisible by the {n} devices of the mesh on this process")
+        out[k] = jax.make_array_from_process_local_data(NamedSharding(mesh, P(axis)), v)
     return out
 
 
 def replicate(tree, mesh):
-    return jax.device_put(tree, NamedSharding(mesh, P()))
+    """A host pytree (the same on every process) -> arrays replicated over `mesh` (also a mesh
+    spanning several processes)."""
+    sharding = NamedSharding(mesh, P())
+
+    def put(x):
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+    return jax.tree.map(put, tree)
 
 
 PARALLEL_MODES = ("shard_map", "gspmd", "pmap")
