@@ -45,7 +45,6 @@ def parse(argv=None):
     ap.add_argument("--threads", type=int, default=1, help="grain reader threads")
     ap.add_argument("--bf16", action="store_true", help="compute_dtype bfloat16")
     ap.add_argument("--remat", action="store_true", help="rematerialise backbone + per-pair stages")
-    ap.add_argument("--parallel", default="shard_map", choices=["shard_map", "gspmd"], help="multi-device step (train.parallel)")
     ap.add_argument("--compile-only", action="store_true", help="compile the step and report its cost and memory; do not run it")
     ap.add_argument("--no-stages", action="store_true", help="only the whole step (faster)")
     ap.add_argument("--out", default=None, help="JSON path (default benchmarks/results/...)")
@@ -150,7 +149,7 @@ def main(argv=None) -> int:
         "jax": jax.__version__,
         "compute_dtype": cfg.compute_dtype,
         "remat": a.remat,
-        "parallel": a.parallel if n_dev > 1 else None,
+        "parallel": "shard_map" if n_dev > 1 else None,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "matmul_gflops": rate,
         "ms": {},
@@ -161,7 +160,7 @@ def main(argv=None) -> int:
     res["ms"]["host_to_device"] = _median_ms(lambda: put(host), a.repeats)
     batch = put(host)
 
-    step = compiled_step(gd, tx, mesh, mode=a.parallel, remat=a.remat)
+    step = compiled_step(gd, tx, mesh, mode="shard_map", remat=a.remat)
     st = replicate(state, mesh) if mesh is not None else jax.tree.map(lambda x: x.copy(), state)  # donated
     t = time.perf_counter()
     compiled = step.lower(st, batch, key).compile()

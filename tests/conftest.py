@@ -19,6 +19,24 @@ DATA = SHARED / "data"
 PAIRS = ["tiny_full_128x160", "padded_masked_320", "scannet_shift_480x640", "mixed_480x640_384x512"]
 
 
+# Heaviest modules first (durations in docs/NOTES.md): with `-n 2 --dist loadfile` (pytest's
+# options in pyproject.toml) each worker starts on a long module and the short ones fill the gaps.
+HEAVY_FIRST = [
+    "test_parallel.py",
+    "test_training.py",
+    "test_transforms.py",
+    "test_notebooks.py",
+    "test_cli.py",
+    "test_bf16.py",
+    "test_datasets.py",
+]
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(HEAVY_FIRST)))  # stable: module order kept
+
+
 def require(path: Path):
     if not path.exists():
         pytest.skip(f"{path} not present (shared fixtures live beside the repository)")

@@ -1,4 +1,4 @@
-"""Data parallelism: the sharded steps (GSPMD jit, shard_map, pmap) equal the single-device step,
+"""Data parallelism: the sharded steps (shard_map, pmap) equal the single-device step,
 and a 2-process `jax.distributed` run equals one process holding both devices, resume included.
 
 Each check runs in a fresh process with 2 virtual CPU devices (global batch of 2 pairs, tiny
@@ -53,12 +53,6 @@ def compare(name, new, m, lead=False):
     }}
 """
 
-GSPMD = """
-new, m = compiled_step(gd, tx, mesh, mode="gspmd", donate=False)(replicate(state, mesh), shard_batch(batch, mesh), key)
-compare("gspmd", new, m)
-print(json.dumps(res))
-"""
-
 MAPPED = """
 new, m = compiled_step(gd, tx, mesh, mode="shard_map", donate=False)(replicate(state, mesh), shard_batch(batch, mesh), key)
 compare("shard_map", new, m)
@@ -85,10 +79,6 @@ def _check(r):
     a, b = r["loss"]
     assert abs(a - b) <= 1e-5 * abs(a), r
     assert r["grad_rel_diff"] <= 1e-3 and r["stats_abs_diff"] <= 1e-5, r
-
-
-def test_gspmd_step_equals_single_device(tmp_path):
-    _check(_run(GSPMD, tmp_path)["gspmd"])
 
 
 def test_shard_map_and_pmap_steps_equal_single_device(tmp_path):

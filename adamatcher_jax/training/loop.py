@@ -67,7 +67,7 @@ DEFAULTS = {
         "remat": False,
         "padding": "exclude",
         "data_parallel": "auto",  # split each batch over all devices when there are several
-        "parallel": "shard_map",  # how: "shard_map" (each device its own pairs), "gspmd" or "pmap"
+        "parallel": "shard_map",  # how: "shard_map" (each device its own pairs, also across processes) or "pmap"
         "tensorboard": "auto",  # event files in RUN/tensorboard when the package is installed
     },
 }
@@ -270,6 +270,9 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
         log = _quiet
     if ck.latest_step() is not None:
         state, data_state, _ = ck.restore(state, cfg)
+        # orbax gives committed arrays; a fresh state is uncommitted, and jit compiles the two to
+        # different programs (a resumed run would miss the persistent compilation cache)
+        state = jax.device_put(dist.to_host(state))
         log(f"resumed from {ck.directory / str(ck.latest_step())} (step {int(state.step)})")
     n_proc, n_dev = jax.process_count(), jax.device_count()
     parallel = n_dev > 1 if t["data_parallel"] == "auto" else bool(t["data_parallel"])
@@ -298,7 +301,7 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
     )
     if mode == "pmap":
         if n_proc > 1:
-            raise ValueError("train.parallel 'pmap' is single-process here; use 'shard_map' or 'gspmd' across processes")
+            raise ValueError("train.parallel 'pmap' is single-process here; use 'shard_map' across processes")
         state = pmap_replicate(state, n_dev)
     elif mesh is not None:
         state = replicate(state, mesh)

@@ -1,10 +1,9 @@
 """The training step: one pure function of (state, batch, key), for one device or a device mesh.
 
-* Single device or GSPMD data parallelism: `jax.jit(step)` with the batch sharded along its first
-  axis (`shard_batch`); BatchNorm statistics are then global-batch statistics (the official
-  SyncBatchNorm) because the backbone reduces over the whole (sharded) batch axis.
-* `shard_map` / `pmap`: build the step with `axis_name=...`; gradients, metrics and BatchNorm
-  statistics are averaged over that axis.
+* Single device: `jax.jit(step)`.
+* Data parallel (`shard_map` over a mesh, or `pmap`): build the step with `axis_name=...`;
+  gradients, metrics and BatchNorm statistics are averaged over that axis, so BatchNorm uses
+  global-batch statistics (the official SyncBatchNorm). `compiled_step` builds either.
 
 The optimizer is the official recipe (spec section 14): AdamW (0.9, 0.999, eps 1e-8), weight
 decay on all parameters, linear warm-up from `warmup_ratio * lr`, multi-step decay, global-norm
@@ -166,7 +165,7 @@ def replicate(tree, mesh):
     return jax.tree.map(put, tree)
 
 
-PARALLEL_MODES = ("shard_map", "gspmd", "pmap")
+PARALLEL_MODES = ("shard_map", "pmap")
 
 
 def _shard_map():
@@ -187,15 +186,14 @@ def compiled_step(graphdef, tx, mesh=None, *, mode: str = "shard_map", axis: str
 
     mode "shard_map": every device runs the per-pair work of its own pairs (the step built with
     `axis_name`; gradients, metrics and BatchNorm statistics averaged over the axis) -- on a CPU
-    this is what runs the pairs on different cores at the same time. "gspmd": `jax.jit` of the
-    global-batch step with the batch sharded, XLA's partitioner decides. "pmap": `jax.pmap` over
+    this is what runs the pairs on different cores at the same time. "pmap": `jax.pmap` over
     the local devices (the batch gets a leading device axis; `pmap_batch` / `unreplicate`).
+    (A plain `jax.jit` of the global-batch step with the batch sharded, XLA's partitioner
+    deciding, also works but was 1.6x slower than shard_map on 2 CPU devices, docs/NOTES.md.)
     Returns step(state, batch, key) -> (state, metrics).
     """
     donate_args = (0,) if donate else ()
     if mesh is None:
-        return jax.jit(make_train_step(graphdef, tx, **step_kw), donate_argnums=donate_args)
-    if mode == "gspmd":
         return jax.jit(make_train_step(graphdef, tx, **step_kw), donate_argnums=donate_args)
     if mode == "shard_map":
         smap, kw = _shard_map()
