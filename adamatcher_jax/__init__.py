@@ -34,7 +34,7 @@ _WHERE = {
 }
 
 _SUBMODULES = {
-    "api", "bundled", "cli", "compile_cache", "config", "convert", "evaluation", "geometry", "io", "losses",
+    "api", "bundled", "cli", "compile_cache", "config", "convert", "evaluation", "export", "geometry", "io", "losses",
     "matcher", "matching", "nn", "supervision", "training", "types", "viz",
 }  # fmt: skip
 

@@ -7,7 +7,7 @@ from flax import nnx
 from .nn.model import AdaMatcher
 
 
-def functional(model: AdaMatcher, *, differentiable: bool = False, return_intermediates: bool = False):
+def functional(model: AdaMatcher, *, differentiable: bool = False, return_intermediates: bool = False, batch_axis: str | None = None):
     """Split `model` into a pure function and its variables.
 
     Returns (apply, variables) with variables = (params, rest) (rest: BatchNorm statistics) and
@@ -15,6 +15,8 @@ def functional(model: AdaMatcher, *, differentiable: bool = False, return_interm
     function of one pair: `jax.jit(apply)` compiles once per input shape, `jax.vmap(apply,
     in_axes=(None, 0, 0))` matches a batch of same-size pairs, and `jax.grad` differentiates it
     (use differentiable=True to refine every slot in one reverse-mode friendly pass).
+    batch_axis: when `apply` runs under `jax.vmap(..., axis_name=batch_axis)`, pairs share one
+    refinement canvas (the largest the batch needs) instead of every canvas being evaluated.
     """
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
 
@@ -30,6 +32,7 @@ def functional(model: AdaMatcher, *, differentiable: bool = False, return_interm
             scale1,
             differentiable=differentiable,
             return_intermediates=return_intermediates,
+            batch_axis=batch_axis,
         )
 
     return apply, (params, rest)

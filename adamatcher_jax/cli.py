@@ -1,4 +1,4 @@
-"""Command line: `adamatcher-jax match`, `match-pairs`, `convert`."""
+"""Command line: `adamatcher-jax match`, `match-pairs`, `eval`, `convert`, `export`."""
 
 from __future__ import annotations
 
@@ -179,6 +179,35 @@ def cmd_convert(args) -> int:
     return 0
 
 
+def _size_arg(v: str):
+    try:
+        h, w = (int(x) for x in v.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--size takes HEIGHTxWIDTH, e.g. 480x640, got {v!r}") from None
+    if h < 32 or w < 32 or h % 32 or w % 32:
+        raise argparse.ArgumentTypeError(f"--size {h}x{w}: both sides must be multiples of 32 (at least 32)")
+    return h, w
+
+
+def cmd_export(args) -> int:
+    _say(f"adamatcher-jax export: {_describe_weights(args)} for {args.size[0]}x{args.size[1]} (batch {args.batch}) -> {args.output}")
+    _check_writable(args.output, "export artifact")
+    from . import export
+
+    export._need_flatbuffers()
+    matcher = _matcher(args)
+
+    size1 = args.size1 or args.size
+    _say(f"lowering for {', '.join(args.platform or ['the current backend'])} ...")
+    exp = export.export_matcher(
+        matcher.model, args.size, size1, batch=args.batch, weights_as_argument=args.weights_as_argument, platforms=args.platform
+    )
+    export.save(exp, args.output, model=matcher.model, weights_source=args.weights or "bundled")
+    mib = Path(args.output).stat().st_size / 2**20
+    print(f"exported {args.output} ({mib:.1f} MiB, platforms {', '.join(exp.platforms)}); inputs in {args.output}.json")
+    return 0
+
+
 BENCHMARKS = ("homography", "hpatches", "pose", "megadepth", "scannet")
 
 
@@ -302,6 +331,22 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("checkpoint")
     c.add_argument("output")
     c.set_defaults(func=cmd_convert)
+
+    x = sub.add_parser("export", help="write a jax.export artifact (StableHLO + weights) that runs with only jax installed")
+    x.add_argument("output", help="artifact file (a .json description is written next to it)")
+    x.add_argument(
+        "--weights", help="official checkpoint (.ckpt/.pth), converted .npz, or a train.py run directory (default: bundled model)"
+    )
+    x.add_argument("--size", type=_size_arg, required=True, help="input HEIGHTxWIDTH of image0 (multiples of 32)")
+    x.add_argument("--size1", type=_size_arg, help="input HEIGHTxWIDTH of image1 (default: --size)")
+    x.add_argument("--batch", type=_positive("--batch"), default=None, help="export for batches of this many pairs (default: one pair)")
+    x.add_argument(
+        "--max-matches", type=_positive("--max-matches"), default=4096, help="match slots; the most confident are kept (default 4096)"
+    )
+    x.add_argument("--platform", action="append", help="lower for this platform (cpu, cuda, rocm, tpu; repeat for several)")
+    x.add_argument("--weights-as-argument", action="store_true", help="weights as the first argument (<output>.weights.npz)")
+    x.add_argument("--no-cache", dest="cache", action="store_false", help=argparse.SUPPRESS)
+    x.set_defaults(func=cmd_export, bf16=False)
     return ap
 
 

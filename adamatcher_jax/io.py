@@ -97,3 +97,21 @@ def prepare(rgb: np.ndarray, resize: int | None = 832, *, square: bool = True) -
     mask = np.zeros((nh, nw), bool)
     mask[:ch, :cw] = True
     return PreparedImage(out, mask, scale, (h, w))
+
+
+def prepare_to(rgb: np.ndarray, size) -> PreparedImage:
+    """Resize one RGB uint8 image to fit (height, width) = `size` (multiples of 32; aspect kept, the
+    content floored to multiples of 32 as in `prepare`) and pad it to exactly that size: the input
+    protocol of an exported model (`adamatcher_jax.export`)."""
+    H, W = size
+    if H % DF or W % DF:
+        raise ValueError(f"size {H}x{W}: both sides must be multiples of {DF}")
+    h, w = rgb.shape[:2]
+    s = min(H / h, W / w)
+    ch, cw = min(H, max(DF, int(round(h * s)) // DF * DF)), min(W, max(DF, int(round(w * s)) // DF * DF))
+    img = cv2.resize(rgb, (cw, ch)).astype(np.float32) / 255
+    out = np.zeros((H, W, 3), np.float32)
+    out[:ch, :cw] = img
+    mask = np.zeros((H, W), bool)
+    mask[:ch, :cw] = True
+    return PreparedImage(out, mask, np.array([w / cw, h / ch], np.float32), (h, w))

@@ -92,6 +92,8 @@ class Matcher:
         self.model = model
         apply, self.variables = functional(model)
         self._jit = jax.jit(apply)
+        batched, _ = functional(model, batch_axis="pairs")
+        self._jit_batch = jax.jit(jax.vmap(batched, in_axes=(None, 0, 0, 0, 0, 0, 0), axis_name="pairs"))
         self._compiled: dict = {}
 
     @classmethod
@@ -114,20 +116,26 @@ class Matcher:
     def _key(p0, p1):
         return p0.image.shape, p1.image.shape
 
-    def compile(self, p0: io.PreparedImage, p1: io.PreparedImage, log=None):
-        """The executable for these input sizes (compiled, or loaded from the persistent cache)."""
-        key = self._key(p0, p1)
+    def compile(self, p0: io.PreparedImage, p1: io.PreparedImage, log=None, *, batch: int | None = None):
+        """The executable for these input sizes (compiled, or loaded from the persistent cache);
+        `batch`: for stacks of that many pairs (`match_batch`)."""
+        key = self._key(p0, p1) + (batch,)
         if key not in self._compiled:
             from . import compile_cache
 
             (h0, w0), (h1, w1) = p0.image.shape[:2], p1.image.shape[:2]
             if log:
                 where = f"cached in {self.cache_dir} for the next call" if self.cache_dir else "not cached: --no-cache"
-                log(f"compiling for {h0}x{w0} + {h1}x{w1} ({where}) ...")
+                what = "" if batch is None else f" (batches of {batch} pairs)"
+                log(f"compiling for {h0}x{w0} + {h1}x{w1}{what} ({where}) ...")
             hits0, _ = compile_cache.counts()
             t = time.perf_counter()
-            args = (self.variables, p0.image, p1.image, p0.mask, p1.mask, p0.scale, p1.scale)
-            self._compiled[key] = self._jit.lower(*args).compile()
+            args = (p0.image, p1.image, p0.mask, p1.mask, p0.scale, p1.scale)
+            if batch is None:
+                self._compiled[key] = self._jit.lower(self.variables, *args).compile()
+            else:
+                specs = [jax.ShapeDtypeStruct((batch, *np.shape(a)), np.asarray(a).dtype) for a in args]
+                self._compiled[key] = self._jit_batch.lower(self.variables, *specs).compile()
             if log:
                 how = "loaded from the compilation cache" if compile_cache.counts()[0] > hits0 else "compiled"
                 log(f"{how} in {time.perf_counter() - t:.1f} s")
@@ -145,23 +153,51 @@ class Matcher:
         t = time.perf_counter()
         out = fn(self.variables, p0.image, p1.image, p0.mask, p1.mask, p0.scale, p1.scale)
         out = jax.device_get(out)
-        seconds = time.perf_counter() - t
-        v = np.asarray(out.valid)
-        return MatchResult(
-            keypoints0=np.asarray(out.keypoints0)[v],
-            keypoints1=np.asarray(out.keypoints1)[v],
-            confidence=np.asarray(out.confidence)[v],
-            std=np.asarray(out.std)[v],
-            covisibility0=np.asarray(out.covisibility0),
-            covisibility1=np.asarray(out.covisibility1),
-            scale0=p0.scale,
-            scale1=p1.scale,
-            direction=int(out.direction),
-            scale=float(out.scale),
-            num_proposals=int(out.num_proposals),
-            truncated=bool(out.truncated),
-            seconds=seconds,
-        )
+        return _result(out, p0, p1, time.perf_counter() - t)
+
+    def match_batch(self, pairs, *, resize: int | None = 832, square: bool = True, log=None) -> list[MatchResult]:
+        """Match several pairs [(image0, image1), ...] in one vmapped call. The inputs of all pairs
+        must have the same sizes (square padding with one `resize`, the default, gives that). The
+        pairs share one refinement canvas, the largest any of them needs, which keeps every
+        result equal to its single-pair `match` (up to float rounding). `seconds` of each result
+        is the batch's time divided by the number of pairs."""
+        prepared = [self.prepare(a, b, resize=resize, square=square)[2:] for a, b in pairs]
+        if not prepared:
+            raise ValueError("match_batch needs at least one pair")
+        key = self._key(*prepared[0])
+        for i, pp in enumerate(prepared):
+            if self._key(*pp) != key:
+                raise ValueError(
+                    f"match_batch: pair {i} gives inputs {pp[0].image.shape[:2]} + {pp[1].image.shape[:2]}, pair 0 "
+                    f"{key[0][:2]} + {key[1][:2]}; a batch needs equal sizes (square=True with one resize gives them)"
+                )
+        fn = self.compile(*prepared[0], log=log, batch=len(prepared))
+        stacked = [np.stack([getattr(pp[j], f) for pp in prepared]) for f in ("image", "mask", "scale") for j in (0, 1)]
+        im0, im1, m0, m1, s0, s1 = stacked
+        t = time.perf_counter()
+        out = jax.device_get(fn(self.variables, im0, im1, m0, m1, s0, s1))
+        seconds = (time.perf_counter() - t) / len(prepared)
+        return [_result(jax.tree.map(lambda x, i=i: x[i], out), p0, p1, seconds) for i, (p0, p1) in enumerate(prepared)]
+
+
+def _result(out, p0, p1, seconds: float) -> MatchResult:
+    """MatchResult (valid slots only, original pixels) of one pair's device output."""
+    v = np.asarray(out.valid)
+    return MatchResult(
+        keypoints0=np.asarray(out.keypoints0)[v],
+        keypoints1=np.asarray(out.keypoints1)[v],
+        confidence=np.asarray(out.confidence)[v],
+        std=np.asarray(out.std)[v],
+        covisibility0=np.asarray(out.covisibility0),
+        covisibility1=np.asarray(out.covisibility1),
+        scale0=p0.scale,
+        scale1=p1.scale,
+        direction=int(out.direction),
+        scale=float(out.scale),
+        num_proposals=int(out.num_proposals),
+        truncated=bool(out.truncated),
+        seconds=seconds,
+    )
 
 
 _DEFAULT: dict[str, Matcher] = {}

@@ -5,7 +5,11 @@ and MegaDepth-style shifted crops of st_pauls_cathedral resized to the longest s
 (sides floored to multiples of 32) and zero-padded to squares with masks. Each case runs in its own
 process so that the peak resident memory belongs to that case alone.
 
-    python benchmarks/inference.py [--repeats 5] [--threads 2] [--cases 480x640,640pad,832pad]
+    python benchmarks/inference.py [--repeats 5] [--threads 2] [--cases 480x640,640pad,832pad] [--batch 4]
+
+`--batch N` also times N pairs (the case's pair and its swap, alternating) in one call: `jax.vmap`
+with the batch axis named (`functional(..., batch_axis=...)`, one refinement canvas per batch, as
+`Matcher.match_batch`) and a plain `jax.vmap`, reported as ms per pair next to the single call.
 
 Prints a table and writes benchmarks/results/inference_<device>.json.
 """
@@ -57,7 +61,46 @@ def _inputs(case: str):
     return ims[0], ims[1], {"mask0": masks[0], "mask1": masks[1]}
 
 
-def run_case(case: str, repeats: int) -> dict:
+def _time(fn, repeats):
+    import jax
+    import numpy as np
+
+    out = jax.block_until_ready(fn())  # warm-up
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        times.append((time.perf_counter() - t) * 1000)
+    return out, float(np.median(times)), times
+
+
+def _batched(model, variables, im0, im1, kw, batch: int, repeats: int) -> dict:
+    import jax
+    import numpy as np
+
+    from adamatcher_jax.api import functional
+
+    pairs = [
+        (im0, im1, kw.get("mask0"), kw.get("mask1")) if i % 2 == 0 else (im1, im0, kw.get("mask1"), kw.get("mask0")) for i in range(batch)
+    ]
+    args = [np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])]
+    if kw:
+        args += [np.stack([p[2] for p in pairs]), np.stack([p[3] for p in pairs])]
+    axes = (None,) + (0,) * len(args)
+    res = {"batch": batch}
+    for name, (apply, vm_kw) in {
+        "named_axis": (functional(model, batch_axis="pairs")[0], {"axis_name": "pairs"}),
+        "plain": (functional(model)[0], {}),
+    }.items():
+        t = time.perf_counter()
+        compiled = jax.jit(jax.vmap(apply, in_axes=axes, **vm_kw)).lower(variables, *args).compile()
+        res[f"{name}_compile_s"] = time.perf_counter() - t
+        _, med, _ = _time(lambda c=compiled: c(variables, *args), repeats)
+        res[f"{name}_ms_per_pair"] = med / batch
+    return res
+
+
+def run_case(case: str, repeats: int, batch: int | None = None) -> dict:
     import resource
 
     import jax
@@ -72,26 +115,25 @@ def run_case(case: str, repeats: int) -> dict:
     t = time.perf_counter()
     compiled = jax.jit(apply).lower(variables, im0, im1, **kw).compile()
     compile_s = time.perf_counter() - t
-    out = jax.block_until_ready(compiled(variables, im0, im1, **kw))  # warm-up
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        out = jax.block_until_ready(compiled(variables, im0, im1, **kw))
-        times.append((time.perf_counter() - t) * 1000)
-    return {
+    out, med, times = _time(lambda: compiled(variables, im0, im1, **kw), repeats)
+    res = {
         "case": case,
         "hw0": list(im0.shape[:2]),
         "hw1": list(im1.shape[:2]),
         "masks": bool(kw),
         "n_matches": int(np.asarray(out.valid).sum()),
         "scale": float(out.scale),
-        "ms_median": float(np.median(times)),
+        "ms_median": med,
         "ms_all": times,
         "compile_s": compile_s,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "device": str(jax.devices()[0]),
         "jax": jax.__version__,
     }
+    if batch:
+        res["batched"] = _batched(model, variables, im0, im1, kw, batch, repeats)
+        res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return res
 
 
 def _has_taskset(threads: int) -> bool:
@@ -107,10 +149,11 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--output", default=None)
+    ap.add_argument("--batch", type=int, default=None, help="also time batches of this many pairs (vmap)")
     ap.add_argument("--_child", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a._child:
-        print(json.dumps(run_case(a._child, a.repeats)))
+        print(json.dumps(run_case(a._child, a.repeats, a.batch)))
         return 0
     env = dict(os.environ)
     env["OMP_NUM_THREADS"] = str(a.threads)
@@ -119,7 +162,11 @@ def main(argv=None):
     results = []
     for case in a.cases.split(","):
         p = subprocess.run(
-            [*cmd_prefix, sys.executable, __file__, "--_child", case, "--repeats", str(a.repeats)], env=env, capture_output=True, text=True
+            [*cmd_prefix, sys.executable, __file__, "--_child", case, "--repeats", str(a.repeats)]
+            + (["--batch", str(a.batch)] if a.batch else []),
+            env=env,
+            capture_output=True,
+            text=True,
         )
         if p.returncode:
             print(p.stderr[-3000:], file=sys.stderr)
@@ -131,6 +178,14 @@ def main(argv=None):
             f"{r['ms_median']:8.0f} ms/pair  compile {r['compile_s']:5.1f} s  peak {r['peak_rss_mb']:6.0f} MB",
             flush=True,
         )
+        if "batched" in r:
+            b = r["batched"]
+            print(
+                f"{'':>8} batch of {b['batch']}: named axis {b['named_axis_ms_per_pair']:8.0f} ms/pair "
+                f"({b['named_axis_ms_per_pair'] / r['ms_median']:.2f}x single), plain vmap {b['plain_ms_per_pair']:8.0f} ms/pair "
+                f"({b['plain_ms_per_pair'] / r['ms_median']:.2f}x)",
+                flush=True,
+            )
     import jax
 
     from adamatcher_jax.config import AdaMatcherConfig

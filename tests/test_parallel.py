@@ -53,11 +53,14 @@ def compare(name, new, m, lead=False):
     }}
 """
 
-MAPPED = """
+SHARD_MAP = """
 new, m = compiled_step(gd, tx, mesh, mode="shard_map", donate=False)(replicate(state, mesh), shard_batch(batch, mesh), key)
 compare("shard_map", new, m)
-stacked = pmap_replicate(state, 2)
-new, m = compiled_step(gd, tx, mesh, mode="pmap", donate=False)(stacked, pmap_batch(batch, 2), key)
+print(json.dumps(res))
+"""
+
+PMAP = """
+new, m = compiled_step(gd, tx, mesh, mode="pmap", donate=False)(pmap_replicate(state, 2), pmap_batch(batch, 2), key)
 compare("pmap", new, m, lead=True)
 print(json.dumps(res))
 """
@@ -81,12 +84,15 @@ def _check(r):
     assert r["grad_rel_diff"] <= 1e-3 and r["stats_abs_diff"] <= 1e-5, r
 
 
-def test_shard_map_and_pmap_steps_equal_single_device(tmp_path):
+def test_shard_map_step_equals_single_device(tmp_path):
     """The `axis_name` step (gradients, metrics and BatchNorm statistics averaged over the axis;
-    per-pair random draws by global pair index) under shard_map and under jax.pmap."""
-    r = _run(MAPPED, tmp_path)
-    _check(r["shard_map"])
-    _check(r["pmap"])
+    per-pair random draws by global pair index) under shard_map ..."""
+    _check(_run(SHARD_MAP, tmp_path)["shard_map"])
+
+
+def test_pmap_step_equals_single_device(tmp_path):
+    """... and under jax.pmap (the single-device reference comes from the compilation cache)."""
+    _check(_run(PMAP, tmp_path)["pmap"])
 
 
 def _free_port() -> int:
@@ -117,7 +123,7 @@ def _train(out, steps, *, processes=1, extra=()):
     if processes == 1:
         p = subprocess.run(args, capture_output=True, text=True, env=dict(os.environ, XLA_FLAGS=TWO_DEVICES))
         assert p.returncode == 0, p.stderr[-3000:]
-        return
+        return json.loads(p.stdout[p.stdout.index('{\n  "step"') :])  # the summary train.py prints last
     port = _free_port()
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
     procs = [
@@ -169,27 +175,39 @@ def _params_at(run, step):
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    """A global batch of 2 pairs: 4 steps of one process holding both devices (checkpoints at 2
-    and 4), and 2 steps of 2 processes (1 CPU device each, gloo collectives) each reading its own
-    pair of every batch."""
-    one, two = tmp_path_factory.mktemp("one"), tmp_path_factory.mktemp("two")
-    _train(one, 4)
-    _train(two, 2, processes=2)
-    return one, two
+def one(tmp_path_factory):
+    """A global batch of 2 pairs: 4 steps of one process holding both devices (checkpoints at 2 and 4)."""
+    run = tmp_path_factory.mktemp("one")
+    return run, _train(run, 4)
 
 
-def test_two_processes_equal_one_process_with_two_devices(runs):
-    one, two = runs
+@pytest.fixture(scope="module")
+def two(tmp_path_factory):
+    """2 steps of 2 processes (1 CPU device each, gloo collectives), each reading its own pair of
+    every batch."""
+    run = tmp_path_factory.mktemp("two")
+    _train(run, 2, processes=2)
+    return run
+
+
+def test_one_process_splits_the_batch_over_its_devices(one):
+    run, summary = one
+    assert summary["devices"] == 2 and summary["processes"] == 1 and summary["step"] == 4
+    assert len(_losses(run)) == 4 and np.isfinite(_losses(run)).all()
+    assert sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit()) == [2, 4]
+
+
+def test_two_processes_equal_one_process_with_two_devices(one, two):
+    one, _ = one
     assert len(_losses(one)) == 4 and len(_losses(two)) == 2
     np.testing.assert_allclose(_losses(two), _losses(one)[:2], rtol=1e-5)
     _same_params(_params_at(one, 2), _params(two))
 
 
-def test_two_process_run_resumes_the_same_stream(runs):
+def test_two_process_run_resumes_the_same_stream(one, two):
     """The 2-process run resumes at step 2 from its checkpoint (restored by every process; the
     data iterator state is the same on both) and continues exactly as the straight run."""
-    one, two = runs
+    one, _ = one
     _train(two, 4, processes=2)
     assert len(_losses(two)) == 4
     np.testing.assert_allclose(_losses(two), _losses(one), rtol=1e-5)

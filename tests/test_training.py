@@ -143,6 +143,21 @@ def test_unsupported_data_kind_is_a_clear_error(tmp_path):
             train(cfg, tmp_path / name, progress=False)
 
 
+def test_training_starts_from_given_weights(tmp_path):
+    """`model.init` loads a model.npz of ours (its embedded config is not a weight) or official
+    weights; with no step taken, the run's model.npz holds exactly those weights."""
+    from adamatcher_jax.bundled import DEFAULT_MODEL
+
+    if not DEFAULT_MODEL.exists():
+        pytest.skip("no bundled default model in this checkout")
+    train(smoke_config(**{"model.init": f'"{DEFAULT_MODEL}"'}), tmp_path, progress=False, stop_after=0)
+    with np.load(DEFAULT_MODEL) as a, np.load(tmp_path / "model.npz") as b:
+        floats = [k for k in a.files if a[k].dtype.kind == "f"]
+        assert len(floats) > 100 and set(floats) <= set(b.files)
+        for k in floats:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
 def test_homography_validation_of_the_bundled_model():
     """Validation on held-out synthetic pairs reports sane figures for the bundled model (measured
     precision@3px 0.33 with 20 matches per pair on these 6 pairs at step 5500)."""

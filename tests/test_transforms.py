@@ -56,6 +56,24 @@ def test_vmap_equals_loop(jitted):
         _assert_tree_close(jax.tree.map(lambda x, i=i: x[i], batched), single)
 
 
+def test_vmap_with_batch_axis_keeps_one_canvas_and_equals_loop(tiny_model, jitted):
+    """With `batch_axis`, the canvas switch of the refinement stays a switch under vmap (vmap turns
+    a per-pair switch into a select over every canvas), and the results are the single-pair ones."""
+    _, f, var = jitted
+    apply_b, _ = functional(tiny_model, batch_axis="pairs")
+    apply, _ = functional(tiny_model)
+    a0, a1 = _images(1)
+    b0, b1 = _images(2)
+    x0, x1 = np.stack([a0, b0]), np.stack([a1, b1])
+    with_axis = jax.vmap(apply_b, in_axes=(None, 0, 0), axis_name="pairs")
+    plain = jax.vmap(apply, in_axes=(None, 0, 0))
+    n_cond = lambda fn: str(jax.make_jaxpr(fn)(var, x0, x1)).count("cond[")
+    assert n_cond(with_axis) > n_cond(plain)
+    batched = jax.jit(with_axis)(var, x0, x1)
+    for i, single in enumerate((f(var, a0, a1), f(var, b0, b1))):
+        _assert_tree_close(jax.tree.map(lambda x, i=i: x[i], batched), single)
+
+
 def test_no_retrace_for_same_shapes(tiny_model):
     apply, var = functional(tiny_model)
     traces = []

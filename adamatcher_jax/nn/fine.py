@@ -130,10 +130,13 @@ class FineModule(nnx.Module):
         canvas_sizes,
         chunk: int,
         differentiable: bool = False,
+        batch_axis: str | None = None,
     ) -> FineOutput:
         """Refine K slots. Slots [0, num_valid) must hold the valid matches (invalid ones follow).
 
         f2_i [H/2, W/2, C]; y_i [L_i, Cc]; cell_i [K] int32; direction [] int32; scale [] f32.
+        batch_axis: name of an enclosing vmap over pairs; the canvas and the number of chunks are
+        then the batch's maximum, so the switch and the loop stay unbatched (one canvas computed).
         """
         k = cell0.shape[0]
         nw = R.window_size(scale)
@@ -144,13 +147,6 @@ class FineModule(nnx.Module):
         args = (f2_0, f2_1, y0, y1)
 
         def branch(canvas):
-            if differentiable:
-
-                def run():
-                    return self.chunk(*args, c0, c1, w0, w1, direction, nw, canvas)
-
-                return run
-
             def run():
                 def body(state):
                     i, rel, std = state
@@ -163,6 +159,8 @@ class FineModule(nnx.Module):
                     return i + 1, rel, std
 
                 needed = (num_valid + chunk - 1) // chunk
+                if batch_axis is not None:
+                    needed = jax.lax.pmax(needed, batch_axis)
                 init = (jnp.int32(0), jnp.zeros((kp, 2), jnp.float32), jnp.zeros((kp,), jnp.float32))
                 _, rel, std = jax.lax.while_loop(lambda st: st[0] < needed, body, init)
                 return rel, std
@@ -177,5 +175,7 @@ class FineModule(nnx.Module):
             return FineOutput(rel[:k], std[:k])
         branches = [branch(c) for c in canvas_sizes]
         idx = R.canvas_index(nw, canvas_sizes)
+        if batch_axis is not None:
+            idx = jax.lax.pmax(idx, batch_axis)
         rel, std = jax.lax.switch(idx, branches)
         return FineOutput(rel[:k], std[:k])

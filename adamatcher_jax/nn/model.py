@@ -83,6 +83,7 @@ class AdaMatcher(nnx.Module):
         *,
         differentiable: bool = False,
         return_intermediates: bool = False,
+        batch_axis: str | None = None,
     ):
         """Match one pair.
 
@@ -91,15 +92,19 @@ class AdaMatcher(nnx.Module):
         scale0/1 [2]: (w_orig / w_input, h_orig / h_input) to express keypoints in original pixels.
         differentiable: refine every slot in one static pass (reverse-mode differentiable)
             instead of the inference loop that skips empty chunks.
+        batch_axis: the axis name of an enclosing `jax.vmap(..., axis_name=...)` over pairs: the
+            refinement then runs on one canvas for the whole batch (the largest any pair needs; a
+            larger canvas is exact, masked to each pair's window) instead of evaluating every
+            canvas per pair, which is what vmap makes of a per-pair `lax.switch`.
         Returns `Matches` (and `Intermediates` if return_intermediates).
         """
         cfg = self.cfg
         check_image("image0", image0, mask0, scale0)
         check_image("image1", image1, mask1, scale1)
         with jax.default_matmul_precision(cfg.precision):
-            return self._forward(image0, image1, mask0, mask1, scale0, scale1, differentiable, return_intermediates)
+            return self._forward(image0, image1, mask0, mask1, scale0, scale1, differentiable, return_intermediates, batch_axis)
 
-    def _forward(self, image0, image1, mask0, mask1, scale0, scale1, differentiable, return_intermediates):
+    def _forward(self, image0, image1, mask0, mask1, scale0, scale1, differentiable, return_intermediates, batch_axis=None):
         cfg = self.cfg
         image0 = image0.astype(jnp.float32)
         image1 = image1.astype(jnp.float32)
@@ -131,6 +136,7 @@ class AdaMatcher(nnx.Module):
             canvas_sizes=cfg.fine_canvas_sizes,
             chunk=cfg.fine_chunk,
             differentiable=differentiable,
+            batch_axis=batch_axis,
         )
         matches = assemble_matches(slots, fine, coarse, inter, num, w0, w1, scale0, scale1, cfg.max_matches)
         if return_intermediates:

@@ -257,9 +257,11 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
     mcfg = model_config(cfg)
     model = AdaMatcher(mcfg, rngs=nnx.Rngs(t["seed"]))
     if cfg["model"].get("init"):
-        from ..convert import load_official_into, read_state_dict
+        from ..convert import CONFIG_KEY, load_official_into, read_state_dict
 
-        load_official_into(model, read_state_dict(cfg["model"]["init"]), source=cfg["model"]["init"])
+        sd = read_state_dict(cfg["model"]["init"])
+        sd.pop(CONFIG_KEY, None)  # a model.npz of ours carries its config; the run's model config rules
+        load_official_into(model, sd, source=cfg["model"]["init"])
     ocfg = OptimConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg["optim"].items()})
     tx = make_optimizer(ocfg)
     graphdef, state = init_state(model, tx)
