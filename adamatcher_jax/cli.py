@@ -81,7 +81,7 @@ def _matcher(args):
     cfg = replace(AdaMatcherConfig(), max_matches=args.max_matches)
     if args.bf16:
         cfg = replace(cfg, compute_dtype="bfloat16")
-    m = Matcher.from_weights(weights, cfg, compilation_cache=args.cache)
+    m = Matcher.from_weights(weights, cfg, log=_say, compilation_cache=args.cache)
     c = m.model.cfg
     _say(
         f"loaded {m.num_params:,} parameters (d_model {c.d_model}, {c.assignment} assignment, {c.compute_dtype}, "
@@ -212,36 +212,36 @@ BENCHMARKS = ("homography", "hpatches", "pose", "megadepth", "scannet")
 
 
 def _pairs_for(args):
-    from .evaluation import pipelines as P
+    from .evaluation import pipelines
 
     b = args.benchmark
     if b == "homography":
-        return P.homography_index(args.data)
+        return pipelines.homography_index(args.data)
     if b == "hpatches":
-        return P.hpatches(args.data, args.subset)
+        return pipelines.hpatches(args.data, args.subset)
     if b == "pose":
         if not args.pairs:
             raise ValueError("pose needs --pairs FILE (.json/.npz with image0, image1, K0, K1, T_0to1)")
-        return [p for f in args.pairs for p in P.pose_pairs(f)]
+        return [p for f in args.pairs for p in pipelines.pose_pairs(f)]
     if b == "megadepth":
         if not args.pairs:
             raise ValueError("megadepth needs --pairs SCENE_INFO.npz [...] and --data IMAGES_ROOT")
-        return P.megadepth_scene_info(args.pairs, args.data)
+        return pipelines.megadepth_scene_info(args.pairs, args.data)
     if not args.pairs or not args.intrinsics:
         raise ValueError("scannet needs --pairs test.npz, --intrinsics intrinsics.npz and --data IMAGES_ROOT")
-    return P.scannet_test(args.pairs[0], args.intrinsics, args.data)
+    return pipelines.scannet_test(args.pairs[0], args.intrinsics, args.data)
 
 
 def cmd_eval(args) -> int:
-    from .evaluation import pipelines as P
+    from .evaluation import pipelines
 
     pairs = _pairs_for(args)
     if args.sift:
-        matcher = P.SIFTMatcher()
+        matcher = pipelines.SIFTMatcher()
         label = "OpenCV SIFT"
     else:
         weights = args.weights or _default_weights()
-        matcher = P.AdaMatcherMatcher(
+        matcher = pipelines.AdaMatcherMatcher(
             weights,
             resize=args.resize,
             square=args.square,
@@ -251,16 +251,18 @@ def cmd_eval(args) -> int:
         )
         label = f"AdaMatcher-JAX ({matcher.settings['weights']})"
     out = args.out or f"eval/{args.benchmark}_{'sift' if args.sift else 'adamatcher'}"
-    s = P.evaluate(pairs, matcher, out, benchmark=args.benchmark, protocol={"ransac_runs": args.ransac_runs}, overwrite=args.overwrite)
+    s = pipelines.evaluate(
+        pairs, matcher, out, benchmark=args.benchmark, protocol={"ransac_runs": args.ransac_runs}, overwrite=args.overwrite
+    )
     kind = "homography" if pairs and pairs[0].kind == "homography" else "pose"
     keys = (
         ["acc@1px", "acc@3px", "acc@5px", "auc@3px", "auc@5px", "auc@10px", "mma@1", "mma@3", "mma@5"]
         if kind == "homography"
         else ["auc@5", "auc@10", "auc@20", "prec@1e-04", "prec@5e-04", "median_error"]
     )
-    table = P.markdown_table({label: s}, keys + ["mean_matches"]) + f"\n\n{s['caption']}"
+    table = pipelines.markdown_table({label: s}, keys + ["mean_matches"]) + f"\n\n{s['caption']}"
     (Path(out) / "results.md").write_text(table + "\n")
-    P.plot_accuracy({label: s}, Path(out) / "accuracy.png", kind=kind, max_t=10 if kind == "homography" else 20)
+    pipelines.plot_accuracy({label: s}, Path(out) / "accuracy.png", kind=kind, max_t=10 if kind == "homography" else 20)
     print(table)
     print(f"summary: {Path(out) / 'summary.json'}")
     return 0

@@ -12,6 +12,9 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
+DF = 32  # image sides must be multiples of the 1/32 patch size
+PATCH = 4  # 1/8 cells per 1/32 patch side (RESOLUTION 32 / 8)
+
 
 @dataclass(frozen=True)
 class AdaMatcherConfig:

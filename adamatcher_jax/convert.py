@@ -170,22 +170,46 @@ CONFIG_KEY = "__adamatcher_config__"
 RUNTIME_FIELDS = ("max_matches", "fine_chunk", "precision", "compute_dtype")  # may differ from the saved config
 
 
-def load_official(path: str | os.PathLike, cfg: AdaMatcherConfig | None = None) -> AdaMatcher:
+def _caller_fields(cfg: AdaMatcherConfig | None, overrides: Mapping | None) -> dict:
+    """The config fields the caller chose: the runtime fields of `cfg`, every field of `cfg` that
+    differs from the defaults, and `overrides` (checked against the field names)."""
+    names = [f.name for f in dataclasses.fields(AdaMatcherConfig)]
+    out = {}
+    if cfg is not None:
+        default = AdaMatcherConfig()
+        out = {n: getattr(cfg, n) for n in names if n in RUNTIME_FIELDS or getattr(cfg, n) != getattr(default, n)}
+    for k, v in (overrides or {}).items():
+        if k not in names:
+            raise ValueError(f"unknown model config field {k!r}; the fields are: {', '.join(names)}")
+        out[k] = tuple(v) if isinstance(v, list) else v
+    return out
+
+
+def load_official(
+    path: str | os.PathLike, cfg: AdaMatcherConfig | None = None, *, overrides: Mapping | None = None, log=None
+) -> AdaMatcher:
     """Build a model from an official checkpoint, a converted / exported .npz, or a train.py run
     directory (its model.npz).
 
-    Files written by `save_npz` carry their architecture config; it is used instead of `cfg`,
-    except for the runtime fields of `cfg` (max_matches, fine_chunk, precision).
+    Files written by `save_npz` carry their config; the model gets that saved config with the
+    caller's choices on top: the runtime fields of `cfg` (max_matches, fine_chunk, precision,
+    compute_dtype), every other field of `cfg` that differs from the defaults, and `overrides`
+    (e.g. {"assignment": "one_to_one"}). Nothing the caller set is silently replaced; `log` (e.g.
+    print) is told which saved fields the caller's values replaced. Files without a config (official
+    checkpoints) use `cfg` (default: the official outdoor config) with `overrides`.
     """
     if os.path.isdir(path) and os.path.isfile(os.path.join(path, "model.npz")):
         path = os.path.join(path, "model.npz")  # a train.py run directory
     sd = read_state_dict(path)
+    mine = _caller_fields(cfg, overrides)
     if CONFIG_KEY in sd:
         saved = AdaMatcherConfig.from_dict(json.loads(str(sd.pop(CONFIG_KEY))))
-        if cfg is not None:
-            saved = dataclasses.replace(saved, **{f: getattr(cfg, f) for f in RUNTIME_FIELDS})
-        cfg = saved
-    cfg = cfg or AdaMatcherConfig()
+        changed = {k: (getattr(saved, k), v) for k, v in mine.items() if getattr(saved, k) != v}
+        if changed and log:
+            log(f"{os.fspath(path)}: saved config, with " + ", ".join(f"{k}={v!r} (saved {old!r})" for k, (old, v) in changed.items()))
+        cfg = dataclasses.replace(saved, **mine)
+    else:
+        cfg = dataclasses.replace(cfg or AdaMatcherConfig(), **mine)
     model = nnx.eval_shape(lambda: AdaMatcher(cfg))  # no random init: every value is overwritten
     return load_official_into(model, sd, source=os.fspath(path))
 

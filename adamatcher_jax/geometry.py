@@ -1,4 +1,5 @@
-"""Two-view geometry shared by supervision and evaluation (pure jnp, static shapes, jit/vmap safe).
+"""Two-view geometry shared by supervision and evaluation (pure jnp, static shapes, jit/vmap safe;
+`relative_pose` is the one host-side numpy helper).
 
 Conventions (those of LoFTR and the official AdaMatcher): points are (x, y) pixels with integer
 coordinates at pixel centres; poses are world->camera `T = [R t; 0 1]`; `T_0to1 = T1 @ inv(T0)`
@@ -11,6 +12,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 HI = jax.lax.Precision.HIGHEST
 
@@ -34,9 +36,11 @@ def essential_from_pose(T_0to1):
     return jnp.matmul(skew(T[..., :3, 3]), T[..., :3, :3], precision=HI)
 
 
-def relative_pose(T0_w2c, T1_w2c):
-    """T_0to1 = T1 @ inv(T0) for world->camera poses."""
-    return jnp.matmul(T1_w2c, jnp.linalg.inv(T0_w2c), precision=HI)
+def relative_pose(T0_w2c, T1_w2c) -> np.ndarray:
+    """T_0to1 = T1 @ inv(T0) [4, 4] float64 for world->camera poses (host side, numpy: dataset
+    readers and evaluation pairs)."""
+    T0, T1 = np.asarray(T0_w2c, np.float64), np.asarray(T1_w2c, np.float64)
+    return T1 @ np.linalg.inv(T0)
 
 
 def symmetric_epipolar_distance(pts0, pts1, E, K0, K1):

@@ -13,7 +13,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-DF = 32
+from .config import DF
 
 
 class PreparedImage(NamedTuple):

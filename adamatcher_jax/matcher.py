@@ -97,10 +97,12 @@ class Matcher:
         self._compiled: dict = {}
 
     @classmethod
-    def from_weights(cls, path: str | os.PathLike, cfg=None, **kw) -> Matcher:
+    def from_weights(cls, path: str | os.PathLike, cfg=None, *, overrides=None, log=None, **kw) -> Matcher:
+        """`convert.load_official(path, cfg, overrides=..., log=...)` (the caller's config fields win
+        over a config saved with the weights) wrapped in a Matcher."""
         from .convert import load_official
 
-        return cls(load_official(path, cfg), **kw)
+        return cls(load_official(path, cfg, overrides=overrides, log=log), **kw)
 
     @property
     def num_params(self) -> int:

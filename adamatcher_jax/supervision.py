@@ -26,9 +26,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import geometry as G
-
-PATCH = 4  # 1/8 cells per 1/32 patch side
+from . import geometry
+from .config import PATCH
 
 
 class LevelMatches(NamedTuple):
@@ -128,12 +127,12 @@ def _derive(src, step_src, w_src: int, step_tgt, w_tgt: int, l_tgt: int, E_s2t, 
     source point whose epipolar line passes closest to the target cell's grid point.
     """
     valid, target, grid, warp = src
-    keep = valid & (G.symmetric_epipolar_distance(grid, warp, E_s2t, K_s, K_t) <= thr)
+    keep = valid & (geometry.symmetric_epipolar_distance(grid, warp, E_s2t, K_s, K_t) <= thr)
     hit = jnp.zeros((l_tgt,), bool).at[jnp.where(keep, target, l_tgt)].set(True, mode="drop")
     t_grid = cell_points(jnp.arange(l_tgt, dtype=jnp.int32), w_tgt, step_tgt)
 
     def dist(rows):
-        d = G.symmetric_epipolar_distance(t_grid[rows][:, None, :], grid[None, :, :], E_t2s, K_t, K_s)
+        d = geometry.symmetric_epipolar_distance(t_grid[rows][:, None, :], grid[None, :, :], E_t2s, K_t, K_s)
         return jnp.where(keep[None, :], d, jnp.inf)
 
     best = _chunked_argmin(dist, l_tgt, grid.shape[0])
@@ -143,7 +142,7 @@ def _derive(src, step_src, w_src: int, step_tgt, w_tgt: int, l_tgt: int, E_s2t, 
     return (keep, target, grid, warp), (hit, d_target, t_grid, d_warp)
 
 
-def _assign_level(hw0, hw1, step0, step1, wh0, wh1, grid0, grid1, wr0: G.Warp, wr1: G.Warp, src_ok0, src_ok1, epi):
+def _assign_level(hw0, hw1, step0, step1, wh0, wh1, grid0, grid1, wr0: geometry.Warp, wr1: geometry.Warp, src_ok0, src_ok1, epi):
     """Shared core: level co-visibility, consistency switch, optional fallback and epipolar filter."""
     (h0, w0), (h1, w1) = hw0, hw1
     l0, l1 = h0 * w0, h1 * w1
@@ -177,8 +176,8 @@ def _assign_level(hw0, hw1, step0, step1, wh0, wh1, grid0, grid1, wr0: G.Warp, w
             dir0, dir1 = jax.lax.switch(fallback, [direct, from0, from1])
         v0, t0, g0, p0 = dir0
         v1, t1, g1, p1 = dir1
-        v0 = v0 & (G.symmetric_epipolar_distance(g0, p0, E01, K0, K1) <= thr)
-        v1 = v1 & (G.symmetric_epipolar_distance(p1, g1, E01, K0, K1) <= thr)
+        v0 = v0 & (geometry.symmetric_epipolar_distance(g0, p0, E01, K0, K1) <= thr)
+        v1 = v1 & (geometry.symmetric_epipolar_distance(p1, g1, E01, K0, K1) <= thr)
         dir0, dir1 = (v0, t0, g0, p0), (v1, t1, g1, p1)
     v0, t0, _, p0 = dir0
     v1, t1, _, p1 = dir1
@@ -297,8 +296,8 @@ def depth_ground_truth(
     sc1 = _vec2(scale1, [1.0, 1.0], "scale1")
     wh0 = _vec2(size0, [hw0[1], hw0[0]], "size0")
     wh1 = _vec2(size1, [hw1[1], hw1[0]], "size1")
-    E01 = G.essential_from_pose(T01)
-    E10 = G.essential_from_pose(T10)
+    E01 = geometry.essential_from_pose(T01)
+    E10 = geometry.essential_from_pose(T10)
 
     def level(s, m0, m1):
         lh0 = (hw0[0] // s, hw0[1] // s)
@@ -319,8 +318,8 @@ def depth_ground_truth(
             g1 = jnp.where(m1[:, None], g1, 0.0)
             if padding == "exclude":
                 ok1 = m1
-        wr0 = G.warp_with_depth(g0, depth0, depth1, T01, T10, K0, K1, cycle_threshold)
-        wr1 = G.warp_with_depth(g1, depth1, depth0, T10, T01, K1, K0, cycle_threshold)
+        wr0 = geometry.warp_with_depth(g0, depth0, depth1, T01, T10, K0, K1, cycle_threshold)
+        wr1 = geometry.warp_with_depth(g1, depth1, depth0, T10, T01, K1, K0, cycle_threshold)
         epi = (E01, E10, K0, K1, jnp.float32(epipolar_threshold), fallback)
         return _assign_level(lh0, lh1, step0, step1, jnp.floor(wh0 / s), jnp.floor(wh1 / s), g0, g1, wr0, wr1, ok0, ok1, epi)
 
@@ -363,13 +362,13 @@ def homography_ground_truth(H_0to1, hw0, hw1, mask0=None, mask1=None, *, padding
     wh1 = jnp.array([hw1[1], hw1[0]], jnp.float32)
 
     def warp(pts, H, src_mask, dst_mask):
-        w, front = G.warp_with_homography(pts, H)
+        w, front = geometry.warp_with_homography(pts, H)
         hb, wb = dst_mask.shape
         inside = front & (w[:, 0] > 0) & (w[:, 0] < wb - 1) & (w[:, 1] > 0) & (w[:, 1] < hb - 1)
-        src_ok = G.lookup_nearest(src_mask, pts)
-        dst_ok = G.lookup_nearest(dst_mask, jnp.where(inside[:, None], w, 0.0))
+        src_ok = geometry.lookup_nearest(src_mask, pts)
+        dst_ok = geometry.lookup_nearest(dst_mask, jnp.where(inside[:, None], w, 0.0))
         valid = inside & src_ok & dst_ok
-        return G.Warp(w, valid, src_ok, jnp.ones_like(valid))
+        return geometry.Warp(w, valid, src_ok, jnp.ones_like(valid))
 
     def level(s, use_masks):
         lh0 = (hw0[0] // s, hw0[1] // s)

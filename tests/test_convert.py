@@ -95,3 +95,21 @@ def test_saved_config_selects_the_architecture(tmp_path):
     a = dict(nnx.to_flat_state(nnx.state(model)))
     for p, v in nnx.to_flat_state(nnx.state(again)):
         np.testing.assert_array_equal(np.asarray(v.get_value()), np.asarray(a[p].get_value()))
+
+
+def test_saved_config_keeps_what_the_caller_asks_for(tmp_path):
+    """A .npz with its config: the caller's fields (runtime fields of cfg, non-default fields of
+    cfg, overrides) win over the saved ones, and `log` is told which; unknown fields are refused."""
+    path = tmp_path / "m.npz"
+    convert.save_npz(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), path)
+    plain = convert.load_official(path)
+    assert plain.cfg == tiny()  # the saved architecture, not the default outdoor one
+    said = []
+    m = convert.load_official(
+        path, AdaMatcherConfig(max_matches=77, inference_conf_threshold=0.3), overrides={"assignment": "one_to_one"}, log=said.append
+    )
+    assert (m.cfg.max_matches, m.cfg.inference_conf_threshold, m.cfg.assignment) == (77, 0.3, "one_to_one")
+    assert m.cfg.d_model == tiny().d_model
+    assert len(said) == 1 and "assignment='one_to_one' (saved 'adaptive')" in said[0] and "max_matches=77" in said[0]
+    with pytest.raises(ValueError, match="unknown model config field 'assignmnet'"):
+        convert.load_official(path, overrides={"assignmnet": "one_to_one"})

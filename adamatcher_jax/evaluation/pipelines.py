@@ -20,8 +20,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..geometry import relative_pose
 from ..io import need as _need
-from . import metrics as M
+from ..progress import Progress
+from . import metrics
 
 
 @dataclass
@@ -150,7 +152,7 @@ def megadepth_scene_info(npz_paths, images_root) -> list[Pair]:
                     _need(root / z["image_paths"][i1], "image"),
                     K0=z["intrinsics"][i0].astype(np.float64),
                     K1=z["intrinsics"][i1].astype(np.float64),
-                    T_0to1=(T1 @ np.linalg.inv(T0)).astype(np.float64),
+                    T_0to1=relative_pose(T0, T1),
                 )
             )
     return pairs
@@ -228,14 +230,13 @@ class AdaMatcherMatcher:
         assignment: str = "adaptive",
         compute_dtype: str = "float32",
     ):
-        from dataclasses import replace
-
         from ..config import AdaMatcherConfig
         from ..convert import load_official
         from ..matcher import Matcher
 
-        model = load_official(weights, AdaMatcherConfig(max_matches=max_matches, compute_dtype=compute_dtype))
-        model.cfg = replace(model.cfg, assignment=assignment)
+        model = load_official(
+            weights, AdaMatcherConfig(max_matches=max_matches, compute_dtype=compute_dtype), overrides={"assignment": assignment}
+        )
         self.weights = str(weights)
         self.resize, self.square, self.assignment = resize, square, assignment
         self.cfg = model.cfg
@@ -284,13 +285,6 @@ def versions() -> dict:
     return out
 
 
-def _bar(i, n, t0, stream=sys.stderr):
-    el = time.time() - t0
-    eta = el / max(i, 1) * (n - i)
-    stream.write(f"\r[{'#' * int(30 * i / n)}{'.' * (30 - int(30 * i / n))}] {i}/{n} pairs, ETA {eta:5.0f} s")
-    stream.flush()
-
-
 def evaluate(
     pairs, matcher, out_dir, *, benchmark: str, protocol: dict | None = None, overwrite: bool = False, progress: bool = True
 ) -> dict:
@@ -307,7 +301,8 @@ def evaluate(
     stamp.write_text(json.dumps(settings, indent=2, sort_keys=True))
     cache = out / "predictions"
     cache.mkdir(exist_ok=True)
-    per_pair, t0 = [], time.time()
+    per_pair = []
+    bar = Progress(len(pairs), unit="pairs") if progress else None
     corner, mmas, pose_errs, precs = [], [], [], []
     for i, p in enumerate(pairs):
         f = cache / (hashlib.sha1(p.id.encode()).hexdigest()[:16] + ".npz")
@@ -322,34 +317,36 @@ def evaluate(
         rec = {"id": p.id, "matches": int(len(k0)), "seconds": secs}
         if p.kind == "homography":
             hw = cv2.imread(str(p.image0), cv2.IMREAD_GRAYSCALE).shape[:2]
-            H = M.estimate_homography(k0, k1, protocol["ransac_homography_px"])
-            e = M.corner_error(H, p.H_0to1, hw)
-            m = M.mma(k0, k1, p.H_0to1)
+            H = metrics.estimate_homography(k0, k1, protocol["ransac_homography_px"])
+            e = metrics.corner_error(H, p.H_0to1, hw)
+            m = metrics.mma(k0, k1, p.H_0to1)
             corner.append(e)
             mmas.append(m)
             rec.update(corner_error=e, **m)
         else:
-            e = M.pose_error(k0, k1, p.K0, p.K1, p.T_0to1, protocol["ransac_pose_px"], protocol["ransac_conf"], protocol["ransac_runs"])
-            pr = M.epipolar_precision(k0, k1, p.T_0to1, p.K0, p.K1)
+            e = metrics.pose_error(
+                k0, k1, p.K0, p.K1, p.T_0to1, protocol["ransac_pose_px"], protocol["ransac_conf"], protocol["ransac_runs"]
+            )
+            pr = metrics.epipolar_precision(k0, k1, p.T_0to1, p.K0, p.K1)
             pose_errs.append(e)
             precs.append(pr)
             rec.update(pose_error=e, **pr)
         per_pair.append(rec)
-        if progress:
-            _bar(i + 1, len(pairs), t0)
-    if progress:
-        sys.stderr.write("\n")
-    metrics = {}
+        if bar:
+            bar.update(i + 1)
+    if bar:
+        bar.close()
+    figures = {}
     if corner:
-        metrics.update(M.homography_summary(corner, mmas))
+        figures.update(metrics.homography_summary(corner, mmas))
     if pose_errs:
-        metrics.update(M.pose_summary(pose_errs, precs))
-    metrics["mean_matches"] = float(np.mean([r["matches"] for r in per_pair])) if per_pair else 0.0
+        figures.update(metrics.pose_summary(pose_errs, precs))
+    figures["mean_matches"] = float(np.mean([r["matches"] for r in per_pair])) if per_pair else 0.0
     summary = {
         **settings,
         "caption": describe(settings),
         "pairs": len(pairs),
-        "metrics": metrics,
+        "metrics": figures,
         "versions": versions(),
         "per_pair": per_pair,
     }

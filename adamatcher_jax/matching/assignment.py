@@ -17,7 +17,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-PATCH = 4  # 1/8 cells per 1/32 patch side (RESOLUTION 32 / 8)
+from ..config import PATCH
 
 
 class CoarseScores(NamedTuple):

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from ..matching import refinement as R
+from ..matching import refinement
 from .attention import EncoderLayer
 from .layers import GroupNorm, conv, linear
 
@@ -80,8 +80,8 @@ class FineModule(nnx.Module):
 
     def windows(self, f2_0, f2_1, y0, y1, cell0, cell1, w0: int, w1: int, direction):
         """Merged windows of both images; returns (query, other) according to the direction."""
-        win0 = R.gather_windows(f2_0, cell0, w0)
-        win1 = R.gather_windows(f2_1, cell1, w1)
+        win0 = refinement.gather_windows(f2_0, cell0, w0)
+        win1 = refinement.gather_windows(f2_1, cell1, w1)
         m0 = self.merge(win0, y0[cell0])
         m1 = self.merge(win1, y1[cell1])
         d1 = direction == 1
@@ -101,15 +101,15 @@ class FineModule(nnx.Module):
     def chunk(self, f2_0, f2_1, y0, y1, cell0, cell1, w0, w1, direction, nw, canvas: int):
         _, (q, o) = self.windows(f2_0, f2_1, y0, y1, cell0, cell1, w0, w1, direction)
         _, (q, o) = self.attend(q, o)
-        rel, std, *_ = R.heatmap_expectation(self.head, o, q[:, (R.WINDOW**2) // 2], nw, canvas)
+        rel, std, *_ = refinement.heatmap_expectation(self.head, o, q[:, (refinement.WINDOW**2) // 2], nw, canvas)
         return rel, std
 
     def intermediates(self, f2_0, f2_1, y0, y1, cell0, cell1, w0, w1, direction, nw, canvas: int):
         """Everything the fine stage computes for K slots (static canvas; for inspection/tests)."""
         (wq, wo), (q, o) = self.windows(f2_0, f2_1, y0, y1, cell0, cell1, w0, w1, direction)
         (qs, os_), (qa, oa) = self.attend(q, o)
-        centre = qa[:, (R.WINDOW**2) // 2]
-        rel, std, heat, aligned, logits = R.heatmap_expectation(self.head, oa, centre, nw, canvas)
+        centre = qa[:, (refinement.WINDOW**2) // 2]
+        rel, std, heat, aligned, logits = refinement.heatmap_expectation(self.head, oa, centre, nw, canvas)
         inter = FineIntermediates(wq, wo, q, o, qs, os_, qa, oa, aligned, logits, heat)
         return FineOutput(rel, std), inter
 
@@ -139,7 +139,7 @@ class FineModule(nnx.Module):
         then the batch's maximum, so the switch and the loop stay unbatched (one canvas computed).
         """
         k = cell0.shape[0]
-        nw = R.window_size(scale)
+        nw = refinement.window_size(scale)
         n_chunks = -(-k // chunk)
         kp = n_chunks * chunk
         c0 = jnp.pad(cell0, (0, kp - k))
@@ -174,7 +174,7 @@ class FineModule(nnx.Module):
             rel, std = self.chunk(*args, c0, c1, w0, w1, direction, nw, canvas_sizes[-1])
             return FineOutput(rel[:k], std[:k])
         branches = [branch(c) for c in canvas_sizes]
-        idx = R.canvas_index(nw, canvas_sizes)
+        idx = refinement.canvas_index(nw, canvas_sizes)
         if batch_axis is not None:
             idx = jax.lax.pmax(idx, batch_axis)
         rel, std = jax.lax.switch(idx, branches)

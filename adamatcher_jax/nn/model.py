@@ -11,16 +11,14 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from ..config import AdaMatcherConfig
-from ..matching import assignment as A
+from ..config import DF, AdaMatcherConfig
+from ..matching import assignment
 from ..matching.position import sine_position_table
 from ..types import Features, Intermediates, Matches
 from .backbone import ResNetFPN
 from .fine import FineModule
 from .interaction import FeatureInteraction
 from .layers import compute_dtype
-
-DF = 32  # image sides must be multiples of the 1/32 patch size
 
 
 def check_image(name: str, image, mask=None, scale=None):
@@ -118,8 +116,8 @@ class AdaMatcher(nnx.Module):
 
         feats = self.features(image0, image1)
         inter = self.interact(feats.f8_0, feats.f8_1, m0_d8, m1_d8)
-        coarse = A.coarse_assignment(inter.y0, inter.y1, inter.cas0, inter.cas1, m0_d8, m1_d8, m0_l0, m1_l0, cfg)
-        slots, num = A.select_slots(coarse.proposals, cfg.max_matches)
+        coarse = assignment.coarse_assignment(inter.y0, inter.y1, inter.cas0, inter.cas1, m0_d8, m1_d8, m0_l0, m1_l0, cfg)
+        slots, num = assignment.select_slots(coarse.proposals, cfg.max_matches)
         w0, w1 = W0 // 8, W1 // 8
         fine = self.fine_module.refine(
             feats.f2_0,

@@ -31,6 +31,7 @@ import cv2
 import grain
 import numpy as np
 
+from ..geometry import relative_pose
 from ..io import DF, prepare, read_image
 from ..io import need as _need
 
@@ -86,7 +87,7 @@ def _pad_to(d: np.ndarray, side: int | None, path) -> np.ndarray:
 
 def _relative(T0: np.ndarray, T1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World->camera poses -> (T_0to1, T_1to0) float32."""
-    T01 = T1.astype(np.float64) @ np.linalg.inv(T0.astype(np.float64))
+    T01 = relative_pose(T0, T1)
     return T01.astype(np.float32), np.linalg.inv(T01).astype(np.float32)
 
 

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from ..losses import FineRows, adamatcher_loss
-from ..matching import assignment as A
+from ..matching import assignment
 from ..supervision import GroundTruth, depth_ground_truth, homography_ground_truth
 
 TRAIN_FRACTION_NUM, TRAIN_FRACTION_DEN = 3, 10  # 0.3 of the candidates (integer arithmetic, exact)
@@ -51,14 +51,14 @@ def training_proposals(p, patch_prob, hw_rows, row_patches, col_mask, threshold:
     a = jnp.where(row_patches[:, None], patch_prob * cm[None, :], 0.0)
     k_star = jnp.argmax(a, axis=0)
     valid = jnp.max(a, axis=0) > threshold
-    t = A.to_patches(jax.lax.stop_gradient(p), hw_rows)  # [K, 16, Lc]
+    t = assignment.to_patches(jax.lax.stop_gradient(p), hw_rows)  # [K, 16, Lc]
     sub = jnp.take_along_axis(t, k_star[None, None, :], axis=0)[0] * cm[None, :]  # [16, Lc]
     p_star = jnp.argmax(sub, axis=0)
     score = jnp.max(sub, axis=0)
     h, w = hw_rows
-    wp = w // A.PATCH
-    x = (k_star % wp) * A.PATCH + p_star % A.PATCH
-    y = (k_star // wp) * A.PATCH + p_star // A.PATCH
+    wp = w // assignment.PATCH
+    x = (k_star % wp) * assignment.PATCH + p_star % assignment.PATCH
+    y = (k_star // wp) * assignment.PATCH + p_star // assignment.PATCH
     return TrainProposals((y * w + x).astype(jnp.int32), score, valid)
 
 
@@ -142,17 +142,17 @@ def pair_forward(model, f8_0, f2_0, f8_1, f2_1, mask0, mask1, gt: GroundTruth, k
     m0_l0, m1_l0 = mask0[::32, ::32], mask1[::32, ::32]
     k_drop, k_rows = jax.random.split(key)
     inter = model.interact(f8_0, f8_1, m0_d8, m1_d8, key=k_drop)
-    scores = A.coarse_scores(inter.y0, inter.y1, cfg.temperature)
-    _, pred0 = A.covisible_patches(inter.cas0, m0_l0, cfg.cas_threshold, cfg.patch_fraction_threshold)
-    _, pred1 = A.covisible_patches(inter.cas1, m1_l0, cfg.cas_threshold, cfg.patch_fraction_threshold)
+    scores = assignment.coarse_scores(inter.y0, inter.y1, cfg.temperature)
+    _, pred0 = assignment.covisible_patches(inter.cas0, m0_l0, cfg.cas_threshold, cfg.patch_fraction_threshold)
+    _, pred1 = assignment.covisible_patches(inter.cas1, m1_l0, cfg.cas_threshold, cfg.patch_fraction_threshold)
     train0 = (pred0 | gt.patches0).reshape(-1)
     train1 = (pred1 | gt.patches1).reshape(-1)
     m0, m1 = m0_d8.reshape(-1), m1_d8.reshape(-1)
-    a1 = A.patch_probabilities(jax.lax.stop_gradient(scores.p1), hw0)
-    a0 = A.patch_probabilities(jax.lax.stop_gradient(scores.p0), hw1)
-    s1 = A.overlap_score(a1, train0, m1, cfg.conf_threshold)
-    s0 = A.overlap_score(a0, train1, m0, cfg.conf_threshold)
-    direction, scale = A.direction_and_scale(s0, s1, cfg.max_scale)
+    a1 = assignment.patch_probabilities(jax.lax.stop_gradient(scores.p1), hw0)
+    a0 = assignment.patch_probabilities(jax.lax.stop_gradient(scores.p0), hw1)
+    s1 = assignment.overlap_score(a1, train0, m1, cfg.conf_threshold)
+    s0 = assignment.overlap_score(a0, train1, m0, cfg.conf_threshold)
+    direction, scale = assignment.direction_and_scale(s0, s1, cfg.max_scale)
     lq = max(l0, l1)
     c = gt.coarse
 

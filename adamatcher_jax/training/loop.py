@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -20,8 +19,9 @@ import numpy as np
 from flax import nnx
 
 from ..config import PRESETS
-from ..convert import load_official, save_npz
+from ..convert import save_npz
 from ..nn.model import AdaMatcher
+from ..progress import Progress
 from . import distributed as dist
 from .checkpoint import Checkpointer
 from .data import SyntheticConfig, SyntheticPairs, batches, list_images
@@ -196,7 +196,7 @@ def validate(graphdef, state, pairs, max_matches: int = 512) -> dict:
     Depth + pose pairs: precision (squared symmetric epipolar distance < 1e-4, official) and
     the pose AUC@5/10/20 (LoFTR protocol)."""
     from ..api import functional
-    from ..evaluation import metrics as M
+    from ..evaluation import metrics
 
     model = nnx.merge(graphdef, state.params, state.rest)
     model.eval()
@@ -214,15 +214,15 @@ def validate(graphdef, state, pairs, max_matches: int = 512) -> dict:
         if pose:
             T = np.asarray(p["T_0to1"], np.float64)
             K0, K1 = np.asarray(p["K0"], np.float64), np.asarray(p["K1"], np.float64)
-            precs.append(M.epipolar_precision(k0, k1, T, K0, K1, thresholds=(1e-4,))["prec@1e-04"])
-            errs.append(M.pose_error(k0, k1, K0, K1, T) if len(k0) >= 5 else np.inf)
+            precs.append(metrics.epipolar_precision(k0, k1, T, K0, K1, thresholds=(1e-4,))["prec@1e-04"])
+            errs.append(metrics.pose_error(k0, k1, K0, K1, T) if len(k0) >= 5 else np.inf)
             continue
         H = p["H_0to1"].astype(np.float64)
-        precs.append(float(np.mean(M.reprojection_errors(k0, k1, H) < 3.0)) if len(k0) else 0.0)
-        errs.append(M.corner_error(M.estimate_homography(k0, k1, 3.0), H, p["image0"].shape[:2]))
+        precs.append(float(np.mean(metrics.reprojection_errors(k0, k1, H) < 3.0)) if len(k0) else 0.0)
+        errs.append(metrics.corner_error(metrics.estimate_homography(k0, k1, 3.0), H, p["image0"].shape[:2]))
     errs = np.asarray(errs)
     if "K0" in pairs[0]:
-        auc = {f"pose_{k}": v for k, v in M.error_auc(errs).items()}
+        auc = {f"pose_{k}": v for k, v in metrics.error_auc(errs).items()}
         return {"precision@1e-4": float(np.mean(precs)), **auc, "matches": float(np.mean(nums))}
     return {
         "precision@3px": float(np.mean(precs)),
@@ -230,22 +230,6 @@ def validate(graphdef, state, pairs, max_matches: int = 512) -> dict:
         "homography_acc@5px": float(np.mean(errs <= 5)),
         "matches": float(np.mean(nums)),
     }
-
-
-class Progress:
-    def __init__(self, total: int, start: int, stream=sys.stderr):
-        self.total, self.start, self.t0, self.stream = total, start, time.time(), stream
-
-    def update(self, step: int, loss: float, pairs_per_s: float):
-        done = step - self.start
-        el = time.time() - self.t0
-        rate = done / el if el > 0 else 0.0
-        eta = (self.total - step) / rate if rate > 0 else float("inf")
-        frac = step / max(self.total, 1)
-        bar = "#" * int(30 * frac) + "." * (30 - int(30 * frac))
-        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if np.isfinite(eta) else "--:--:--"
-        self.stream.write(f"\r[{bar}] {step}/{self.total} loss {loss:.4f} {rate:.2f} it/s {pairs_per_s:.2f} pairs/s ETA {eta_s}")
-        self.stream.flush()
 
 
 def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: int | None = None) -> dict:
@@ -321,7 +305,7 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
     key = jax.random.key(t["seed"])
     start = int(dist.to_host(state.step).reshape(-1)[0])
     end = t["steps"] if stop_after is None else min(t["steps"], start + stop_after)
-    bar = Progress(t["steps"], start) if progress and main else None
+    bar = Progress(t["steps"], start, unit="steps") if progress and main else None
     metrics_path = out / "metrics.jsonl"
     tb = open_writer(t["tensorboard"], out / "tensorboard", log=log) if main else None
     last = {}
@@ -345,7 +329,7 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
                     tb.scalars(step, {k: v for k, v in rec.items() if k not in ("step", "time")}, prefix="train/")
                     tb.flush()
                 if bar:
-                    bar.update(step, m["loss"], rec["pairs_per_s"])
+                    bar.update(step, f"loss {m['loss']:.4f} {rec['pairs_per_s']:.2f} pairs/s")
                 if not np.isfinite(m["loss"]):
                     raise FloatingPointError(f"loss became {m['loss']} at step {step}; last checkpoint: {ck.latest_step()}")
             if step % t["ckpt_every"] == 0 or step == end:
@@ -359,7 +343,7 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
                     tb.flush()
                 log(f"\nstep {step} validation: " + ", ".join(f"{k} {x:.3f}" for k, x in v.items()))
     if bar:
-        sys.stderr.write("\n")
+        bar.close()
     if tb:
         tb.close()
     hs = host_state()
@@ -372,8 +356,3 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
 
 def _quiet(*_a, **_k):
     pass
-
-
-def load_trained(path):
-    """Model from a run's `model.npz` (or any exported .npz with its config)."""
-    return load_official(path)
