@@ -40,7 +40,8 @@ def main(argv=None) -> int:
             return 0
         summary = train(cfg, args.out, progress=not args.no_progress, stop_after=args.stop_after)
     except (FileNotFoundError, ImportError, KeyError, ValueError, TrainCheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e  # KeyError's str() is a repr
+        print(f"error: {msg}", file=sys.stderr)
         return 2
     if distributed.is_main():
         print(json.dumps(summary, indent=2))

@@ -357,7 +357,8 @@ def main(argv=None) -> int:
     try:
         return args.func(args)
     except (FileNotFoundError, IsADirectoryError, ValueError, OSError, ImportError, KeyError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e  # KeyError's str() is a repr
+        print(f"error: {msg}", file=sys.stderr)
         return 2
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -73,13 +74,26 @@ DEFAULTS = {
 }
 
 
-def merge(base: dict, over: dict) -> dict:
+def _known(section: str, d: dict) -> set | None:
+    """Keys allowed in a config section (None: free-form, e.g. model.overrides, data.val)."""
+    if section == "optim":
+        return set(d) | {f.name for f in dataclasses.fields(OptimConfig)}
+    return set(d) if section in ("", "model", "data", "train") else None
+
+
+def merge(base: dict, over: dict, where: str = "") -> dict:
+    """`over` (a config file's JSON) on top of `base`; keys starting with `_` are comments. An
+    unknown key is an error naming it and the known ones (a typo must not be silently ignored)."""
     out = copy.deepcopy(base)
+    known = _known(where, out)
     for k, v in over.items():
         if k.startswith("_"):
             continue
+        name = f"{where}.{k}" if where else k
+        if known is not None and k not in known:
+            raise KeyError(f"unknown config key {name!r} (known in {where or 'the top level'}: {', '.join(sorted(known))})")
         if isinstance(v, dict) and isinstance(out.get(k), dict) and k != "overrides":
-            out[k] = merge(out[k], v)
+            out[k] = merge(out[k], v, name)
         else:
             out[k] = v
     return out
@@ -102,8 +116,9 @@ def apply_overrides(cfg: dict, items) -> dict:
             if k not in d or not isinstance(d[k], dict):
                 raise KeyError(f"unknown config section {'.'.join(keys[:-1])!r} in override {item!r}")
             d = d[k]
-        if keys[-1] not in d and keys[-2:-1] != ["overrides"]:
-            raise KeyError(f"unknown config key {path!r} (known: {', '.join(sorted(d))})")
+        known = _known(".".join(keys[:-1]), d)
+        if known is not None and keys[-1] not in known:
+            raise KeyError(f"unknown config key {path!r} (known: {', '.join(sorted(known))})")
         d[keys[-1]] = value
     return cfg
 
@@ -115,9 +130,13 @@ def load_config(path=None, overrides=None) -> dict:
         if not p.exists():
             raise FileNotFoundError(f"config file not found: {p}")
         try:
-            cfg = merge(DEFAULTS, json.loads(p.read_text()))
+            raw = json.loads(p.read_text())
         except json.JSONDecodeError as e:
             raise ValueError(f"config {p} is not valid JSON: {e}") from e
+        try:
+            cfg = merge(DEFAULTS, raw)
+        except KeyError as e:
+            raise KeyError(f"{p}: {e.args[0]}") from None
     return apply_overrides(cfg, overrides)
 
 
