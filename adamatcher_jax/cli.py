@@ -146,23 +146,50 @@ def cmd_match_pairs(args) -> int:
     base = pairs_file.parent
     done = skipped = 0
     failed = []
+    buckets: dict = {}  # input sizes -> pending pairs (--batch)
+
+    def finish(n, a, b, r, rgb0, rgb1, stem):
+        nonlocal done
+        _write(r, rgb0, rgb1, out_dir / f"{stem}.npz", out_dir / f"{stem}.png" if args.viz else None)
+        done += 1
+        print(f"[{n}/{len(lines)}] {a} {b}: {len(r)} matches, {r.seconds:.1f} s", file=sys.stderr, flush=True)
+
+    def fail(n, a, b, e):
+        failed.append((n, f"{a} {b}", f"{type(e).__name__}: {e}"))
+        print(f"[{n}/{len(lines)}] {a} {b}: FAILED", file=sys.stderr, flush=True)
+
+    def flush(key):
+        group = buckets.pop(key)
+        try:
+            results = matcher.match_prepared_batch([g[-2:] for g in group], log=_say, batch=args.batch)
+        except Exception as e:  # noqa: BLE001 - report the pairs and go on
+            for n, a, b, *_ in group:
+                fail(n, a, b, e)
+            return
+        for (n, a, b, rgb0, rgb1, stem, _, _), r in zip(group, results):
+            finish(n, a, b, r, rgb0, rgb1, stem)
+
     for n, (a, b, *_) in enumerate(lines, 1):
         pa, pb = (Path(p) if os.path.isabs(p) else base / p for p in (a, b))
         stem = f"{pa.stem}_{pb.stem}"
-        out = out_dir / f"{stem}.npz"
-        if out.exists() and not args.overwrite:
+        if (out_dir / f"{stem}.npz").exists() and not args.overwrite:
             skipped += 1
             continue
         try:
             rgb0, rgb1 = io.read_image(pa), io.read_image(pb)
-            r = matcher.match(rgb0, rgb1, resize=args.resize, square=args.square, log=_say)
-            _write(r, rgb0, rgb1, out, out_dir / f"{stem}.png" if args.viz else None)
-            done += 1
-            msg = f"{len(r)} matches, {r.seconds:.1f} s"
+            if args.batch is None:
+                finish(n, a, b, matcher.match(rgb0, rgb1, resize=args.resize, square=args.square, log=_say), rgb0, rgb1, stem)
+                continue
+            _, _, p0, p1 = matcher.prepare(rgb0, rgb1, resize=args.resize, square=args.square)
         except Exception as e:  # noqa: BLE001 - report the pair and go on
-            failed.append((n, f"{a} {b}", f"{type(e).__name__}: {e}"))
-            msg = "FAILED"
-        print(f"[{n}/{len(lines)}] {a} {b}: {msg}", file=sys.stderr, flush=True)
+            fail(n, a, b, e)
+            continue
+        key = (p0.image.shape, p1.image.shape)
+        buckets.setdefault(key, []).append((n, a, b, rgb0, rgb1, stem, p0, p1))
+        if len(buckets[key]) == args.batch:
+            flush(key)
+    for key in list(buckets):
+        flush(key)
     print(f"{done} matched, {skipped} skipped (output exists), {len(failed)} failed")
     for n, pair, err in failed:
         print(f"  line {n} ({pair}): {err}")
@@ -313,6 +340,12 @@ def build_parser() -> argparse.ArgumentParser:
     common(mp)
     mp.add_argument("--viz", action="store_true", help="also write a picture per pair")
     mp.add_argument("--overwrite", action="store_true", help="recompute pairs whose output exists")
+    mp.add_argument(
+        "--batch",
+        type=_positive("--batch"),
+        default=None,
+        help="match this many pairs per call (vmap; pairs with equal input sizes, e.g. square padding, share a batch)",
+    )
     mp.set_defaults(func=cmd_match_pairs)
 
     e = sub.add_parser("eval", help="evaluate on a benchmark (homography index, HPatches, pose pairs, MegaDepth, ScanNet)")

@@ -163,9 +163,18 @@ class Matcher:
         pairs share one refinement canvas, the largest any of them needs, which keeps every
         result equal to its single-pair `match` (up to float rounding). `seconds` of each result
         is the batch's time divided by the number of pairs."""
-        prepared = [self.prepare(a, b, resize=resize, square=square)[2:] for a, b in pairs]
+        return self.match_prepared_batch([self.prepare(a, b, resize=resize, square=square)[2:] for a, b in pairs], log=log)
+
+    def match_prepared_batch(self, prepared, *, log=None, batch: int | None = None) -> list[MatchResult]:
+        """`match_batch` of prepared pairs [(p0, p1), ...]. `batch`: run as a batch of this size,
+        repeating the last pair to fill it (so a short last batch reuses the compiled program)."""
         if not prepared:
             raise ValueError("match_batch needs at least one pair")
+        n = len(prepared)
+        if batch is not None:
+            if n > batch:
+                raise ValueError(f"{n} pairs do not fit a batch of {batch}")
+            prepared = list(prepared) + [prepared[-1]] * (batch - n)
         key = self._key(*prepared[0])
         for i, pp in enumerate(prepared):
             if self._key(*pp) != key:
@@ -179,7 +188,7 @@ class Matcher:
         t = time.perf_counter()
         out = jax.device_get(fn(self.variables, im0, im1, m0, m1, s0, s1))
         seconds = (time.perf_counter() - t) / len(prepared)
-        return [_result(jax.tree.map(lambda x, i=i: x[i], out), p0, p1, seconds) for i, (p0, p1) in enumerate(prepared)]
+        return [_result(jax.tree.map(lambda x, i=i: x[i], out), p0, p1, seconds) for i, (p0, p1) in enumerate(prepared[:n])]
 
 
 def _result(out, p0, p1, seconds: float) -> MatchResult:

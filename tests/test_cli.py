@@ -140,6 +140,27 @@ def test_match_pairs_skips_and_reports_failures(tmp_path, weights):
     assert (out / f"{a.stem}_{b.stem}.npz").read_bytes() == b"existing"
 
 
+def test_match_pairs_in_batches_equals_single_pairs(tmp_path):
+    """--batch 2 over 3 readable pairs: one full batch and a short one (filled up, results
+    dropped); each pair's matches are those of a single `match` call; a bad pair is reported.
+    (The bundled tiny model: its programs compile in seconds.)"""
+    if not bundled.DEFAULT_MODEL.exists():
+        pytest.skip("no bundled default model in this checkout")
+    pairs = tmp_path / "pairs.txt"
+    a, b = ASSETS / "st_pauls_0.jpg", ASSETS / "st_pauls_1.jpg"
+    pairs.write_text(f"{a} {b}\n{b} {a}\n{a} {tmp_path / 'missing.jpg'}\n{a} {a}\n")
+    out = tmp_path / "out"
+    rc = cli.main(["match-pairs", str(pairs), "--output-dir", str(out), "--resize", "128", "--batch", "2"])
+    assert rc == 1 and sorted(p.name for p in out.glob("*.npz")) == sorted(f"{x.stem}_{y.stem}.npz" for x, y in ((a, b), (b, a), (a, a)))
+    m = Matcher.from_weights(bundled.DEFAULT_MODEL)
+    for x, y in ((a, b), (a, a)):
+        ref = m.match(x, y, resize=128)
+        with np.load(out / f"{x.stem}_{y.stem}.npz") as z:
+            assert len(z["keypoints0"]) == len(ref)
+            np.testing.assert_allclose(z["keypoints0"], ref.keypoints0, atol=1e-3)
+            np.testing.assert_allclose(z["keypoints1"], ref.keypoints1, atol=1e-3)
+
+
 def test_matcher_array_input_errors(weights):
     m = Matcher.from_weights(weights)
     with pytest.raises(ValueError, match="NaN"):

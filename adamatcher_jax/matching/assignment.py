@@ -8,6 +8,10 @@ match (i, j) is proposed iff P1[i, j] > 0.5, the patch of i is co-visible and j 
 `patch_limit` largest entries of row i. A column of P1 sums to one, so each image-1 cell j has at
 most one such partner: the proposals have a dense form with one slot per query cell j
 (`Proposals`). Direction 0 mirrors this with P0 and one slot per image-0 cell.
+
+`coarse_stage` (scores, co-visibility, patch probabilities, overlap scores, direction, scale) is
+shared by inference (`coarse_assignment`: top-k proposals) and training (`training_rows`:
+proposals over predicted + ground-truth patches, then a fixed number of sampled fine rows).
 """
 
 from __future__ import annotations
@@ -156,16 +160,37 @@ def _pad(x, n, value=0):
     return jnp.pad(x, (0, n - x.shape[0]), constant_values=value)
 
 
-def coarse_assignment(y0, y1, cas0, cas1, mask0_d8, mask1_d8, mask0_l0, mask1_l0, cfg, *, force_direction=None) -> CoarseResult:
-    """The coarse module at inference (spec 8.1-8.4) for one pair.
+class CoarseStage(NamedTuple):
+    """The part of the coarse module that inference and training share (spec 8.1-8.3).
 
-    y0 [L0, C], y1 [L1, C]; cas [h, w]; mask_d8 [h, w] bool; mask_l0 [h/4, w/4] bool.
+    covis_patches0/1: the patches the overlap scores use -- predicted at inference, predicted or
+    ground truth in training. Fields as in `CoarseResult`.
     """
+
+    scores: CoarseScores
+    covis_cells0: jax.Array
+    covis_cells1: jax.Array
+    covis_patches0: jax.Array
+    covis_patches1: jax.Array
+    patch_prob1: jax.Array
+    patch_prob0: jax.Array
+    overlap0: jax.Array
+    overlap1: jax.Array
+    direction: jax.Array
+    scale: jax.Array
+
+
+def coarse_stage(y0, y1, cas0, cas1, mask0_d8, mask1_d8, mask0_l0, mask1_l0, cfg, *, extra_patches=None) -> CoarseStage:
+    """Scores, co-visible cells and patches, patch probabilities, overlap scores, direction and
+    scale of one pair. y0 [L0, C], y1 [L1, C]; cas [h, w]; mask_d8 [h, w] bool; mask_l0 [h/4, w/4].
+    extra_patches: (patches0, patches1) bool [h/4, w/4] added to the predicted co-visible patches
+    (training: the ground-truth ones)."""
     hw0, hw1 = cas0.shape, cas1.shape
-    l0, l1 = hw0[0] * hw0[1], hw1[0] * hw1[1]
     scores = coarse_scores(y0, y1, cfg.temperature)
     cells0, patches0 = covisible_patches(cas0, mask0_l0, cfg.cas_threshold, cfg.patch_fraction_threshold)
     cells1, patches1 = covisible_patches(cas1, mask1_l0, cfg.cas_threshold, cfg.patch_fraction_threshold)
+    if extra_patches is not None:
+        patches0, patches1 = patches0 | extra_patches[0], patches1 | extra_patches[1]
     m0 = mask0_d8.reshape(-1)
     m1 = mask1_d8.reshape(-1)
     a1 = patch_probabilities(jax.lax.stop_gradient(scores.p1), hw0)  # [K0, L1]
@@ -173,30 +198,41 @@ def coarse_assignment(y0, y1, cas0, cas1, mask0_d8, mask1_d8, mask0_l0, mask1_l0
     s1 = overlap_score(a1, patches0.reshape(-1), m1, cfg.conf_threshold)
     s0 = overlap_score(a0, patches1.reshape(-1), m0, cfg.conf_threshold)
     direction, scale = direction_and_scale(s0, s1, cfg.max_scale)
-    if getattr(cfg, "assignment", "adaptive") == "one_to_one":
-        proposals = mutual_nearest_proposals(scores, m0, m1, cfg.one_to_one_threshold, max(l0, l1))
-        return CoarseResult(scores, cells0, cells1, patches0, patches1, a1, a0, s0, s1, jnp.int32(0), scale, proposals)
-    if force_direction is not None:
-        direction = jnp.asarray(force_direction, jnp.int32)
+    return CoarseStage(scores, cells0, cells1, patches0, patches1, a1, a0, s0, s1, direction, scale)
 
-    row_cov0 = patches0.reshape(-1)[patch_of_cell(hw0)]
-    row_cov1 = patches1.reshape(-1)[patch_of_cell(hw1)]
+
+def coarse_assignment(y0, y1, cas0, cas1, mask0_d8, mask1_d8, mask0_l0, mask1_l0, cfg, *, force_direction=None) -> CoarseResult:
+    """The coarse module at inference (spec 8.1-8.4) for one pair: `coarse_stage` on the predicted
+    co-visible patches, then the proposals (top `patch_limit` per row, threshold) of the direction.
+    """
+    st = coarse_stage(y0, y1, cas0, cas1, mask0_d8, mask1_d8, mask0_l0, mask1_l0, cfg)
+    hw0, hw1 = cas0.shape, cas1.shape
+    l0, l1 = hw0[0] * hw0[1], hw1[0] * hw1[1]
+    m0 = mask0_d8.reshape(-1)
+    m1 = mask1_d8.reshape(-1)
+    if getattr(cfg, "assignment", "adaptive") == "one_to_one":
+        proposals = mutual_nearest_proposals(st.scores, m0, m1, cfg.one_to_one_threshold, max(l0, l1))
+        return CoarseResult(*st._replace(direction=jnp.int32(0)), proposals)
+    direction = st.direction if force_direction is None else jnp.asarray(force_direction, jnp.int32)
+
+    row_cov0 = st.covis_patches0.reshape(-1)[patch_of_cell(hw0)]
+    row_cov1 = st.covis_patches1.reshape(-1)[patch_of_cell(hw1)]
     lq = max(l0, l1)
     k = cfg.patch_limit
     thr = cfg.inference_conf_threshold
 
     def dir1():  # query = image-1 cell j, partner = image-0 cell
-        partner, score, valid = dense_proposals(scores.p1, row_cov0, m1, k, thr)
+        partner, score, valid = dense_proposals(st.scores.p1, row_cov0, m1, k, thr)
         cell1 = jnp.arange(l1, dtype=jnp.int32)
         return Proposals(_pad(partner, lq), _pad(cell1, lq), _pad(score, lq), _pad(valid, lq, False))
 
     def dir0():  # query = image-0 cell i, partner = image-1 cell
-        partner, score, valid = dense_proposals(scores.p0, row_cov1, m0, k, thr)
+        partner, score, valid = dense_proposals(st.scores.p0, row_cov1, m0, k, thr)
         cell0 = jnp.arange(l0, dtype=jnp.int32)
         return Proposals(_pad(cell0, lq), _pad(partner, lq), _pad(score, lq), _pad(valid, lq, False))
 
     proposals = jax.lax.cond(direction == 1, dir1, dir0)
-    return CoarseResult(scores, cells0, cells1, patches0, patches1, a1, a0, s0, s1, direction, scale, proposals)
+    return CoarseResult(*st._replace(direction=direction), proposals)
 
 
 def mutual_nearest_proposals(scores: CoarseScores, mask0, mask1, threshold: float, lq: int) -> Proposals:
@@ -222,3 +258,130 @@ def select_slots(proposals: Proposals, max_matches: int):
     _, idx = jax.lax.top_k(key, k)
     sel = Proposals(*(x[idx] for x in proposals))
     return sel, jnp.sum(proposals.valid).astype(jnp.int32)
+
+
+# --- the training policy (spec 11): proposals over predicted + ground-truth patches, fixed rows ---
+
+TRAIN_FRACTION_NUM, TRAIN_FRACTION_DEN = 3, 10  # 0.3 of the candidates (integer arithmetic, exact)
+MAX_TRAIN_ROWS = 2500
+MIN_GT_PADS = 200
+
+
+class TrainProposals(NamedTuple):
+    """Dense training proposals of one direction: per query cell, its partner and validity."""
+
+    partner: jax.Array
+    score: jax.Array
+    valid: jax.Array
+
+
+def training_proposals(p, patch_prob, hw_rows, row_patches, col_mask, threshold: float) -> TrainProposals:
+    """Proposals (k, j) with patch probability > threshold over the training patches of the row image.
+
+    p [Lr, Lc] cell probabilities (columns = query cells); patch_prob [K, Lc] (clamped patch sums);
+    row_patches [K] bool: training patches of the row image; col_mask [Lc].
+    A column sums to one, so at most one patch exceeds 0.5 and the dense form is exact; the
+    partner cell is the most probable of the patch's 16 sub-cells (official max over sub-cells).
+    """
+    cm = col_mask.astype(patch_prob.dtype)
+    a = jnp.where(row_patches[:, None], patch_prob * cm[None, :], 0.0)
+    k_star = jnp.argmax(a, axis=0)
+    valid = jnp.max(a, axis=0) > threshold
+    t = to_patches(jax.lax.stop_gradient(p), hw_rows)  # [K, 16, Lc]
+    sub = jnp.take_along_axis(t, k_star[None, None, :], axis=0)[0] * cm[None, :]  # [16, Lc]
+    p_star = jnp.argmax(sub, axis=0)
+    score = jnp.max(sub, axis=0)
+    h, w = hw_rows
+    wp = w // PATCH
+    x = (k_star % wp) * PATCH + p_star % PATCH
+    y = (k_star // wp) * PATCH + p_star // PATCH
+    return TrainProposals((y * w + x).astype(jnp.int32), score, valid)
+
+
+def num_train_rows(l0: int, l1: int) -> int:
+    """Static number of fine rows: min(int(0.3 * max(L0, L1)), 2500) (the official bound without masks)."""
+    n = min(max(l0, l1) * TRAIN_FRACTION_NUM // TRAIN_FRACTION_DEN, MAX_TRAIN_ROWS)
+    if n <= MIN_GT_PADS:
+        raise ValueError(
+            f"images too small for training: {n} fine rows (0.3 x {max(l0, l1)} cells) must exceed the "
+            f"{MIN_GT_PADS} ground-truth pads (official assertion); use inputs of at least 256x256"
+        )
+    return n
+
+
+def candidate_rows(mask0_d8, mask1_d8):
+    """Traced row budget with masks: min(int(0.3 * min(valid area 0, valid area 1)), 2500), where
+    the valid area is (max column count) x (max row count) of the cell mask (official)."""
+
+    def area(m):
+        m = m.astype(jnp.int32)
+        return jnp.max(jnp.sum(m, 0)) * jnp.max(jnp.sum(m, 1))
+
+    n = jnp.minimum(area(mask0_d8), area(mask1_d8))
+    return jnp.minimum(n * TRAIN_FRACTION_NUM // TRAIN_FRACTION_DEN, MAX_TRAIN_ROWS)
+
+
+def sample_rows(key, proposals: TrainProposals, gt_valid, gt_target, n_train, rows: int):
+    """Fixed-size fine rows: predictions then ground-truth pads (official sampling, `jax.random`).
+
+    Predictions: all of them if n_pred <= n_train - 200, else n_train - 200 drawn with replacement;
+    pads: n_train - (predictions kept) drawn with replacement from the GT matches of the direction.
+    Returns (query [rows], partner [rows], valid [rows], is_pad [rows]).
+    """
+    n_pred = jnp.sum(proposals.valid).astype(jnp.int32)
+    n_gt = jnp.sum(gt_valid).astype(jnp.int32)
+    all_pred = n_pred <= n_train - MIN_GT_PADS
+    n_keep = jnp.where(all_pred, n_pred, n_train - MIN_GT_PADS)
+    k1, k2 = jax.random.split(key)
+    s = jnp.arange(rows, dtype=jnp.int32)
+    r_pred = jax.random.randint(k1, (rows,), 0, jnp.maximum(n_pred, 1))
+    r_gt = jax.random.randint(k2, (rows,), 0, jnp.maximum(n_gt, 1))
+    rank = jnp.where(all_pred, s, r_pred)
+    pidx = jnp.searchsorted(jnp.cumsum(proposals.valid.astype(jnp.int32)), rank + 1, side="left")
+    gidx = jnp.searchsorted(jnp.cumsum(gt_valid.astype(jnp.int32)), r_gt + 1, side="left")
+    lq = proposals.valid.shape[0]
+    pidx = jnp.minimum(pidx, lq - 1).astype(jnp.int32)
+    gidx = jnp.minimum(gidx, lq - 1).astype(jnp.int32)
+    is_pred = s < n_keep
+    is_pad = (~is_pred) & (s < n_train) & (n_gt > 0)
+    query = jnp.where(is_pred, pidx, gidx)
+    partner = jnp.where(is_pred, proposals.partner[pidx], gt_target[gidx])
+    return query, partner, is_pred | is_pad, is_pad
+
+
+class TrainingRows(NamedTuple):
+    """The fine rows of one pair in training: direction, query and partner cells, validity."""
+
+    direction: jax.Array
+    query: jax.Array
+    partner: jax.Array
+    valid: jax.Array
+    num_proposals: jax.Array
+
+
+def training_rows(st: CoarseStage, gt_coarse, mask0_d8, mask1_d8, key, n_rows: int, cfg) -> TrainingRows:
+    """Training proposals of the stage's direction (patch probability > conf_threshold over the
+    training patches, `training_proposals`), then `n_rows` rows of predictions and ground-truth
+    pads (`sample_rows`). gt_coarse: `supervision.CoarseTargets` (valid0/1, target0/1)."""
+    hw0, hw1 = mask0_d8.shape, mask1_d8.shape
+    l0, l1 = hw0[0] * hw0[1], hw1[0] * hw1[1]
+    m0, m1 = mask0_d8.reshape(-1), mask1_d8.reshape(-1)
+    train0, train1 = st.covis_patches0.reshape(-1), st.covis_patches1.reshape(-1)
+    lq = max(l0, l1)
+    c = gt_coarse
+
+    def direction_rows(p, pa, hw_rows, train_rows, col_mask, gt_valid, gt_target):
+        pr = training_proposals(p, pa, hw_rows, train_rows, col_mask, cfg.conf_threshold)
+        props = TrainProposals(_pad(pr.partner, lq), _pad(pr.score, lq), _pad(pr.valid, lq, False))
+        return props, _pad(gt_valid, lq, False), _pad(gt_target, lq)
+
+    def dir1():  # image-1 cells query image 0
+        return direction_rows(st.scores.p1, st.patch_prob1, hw0, train0, m1, c.valid1, c.target1)
+
+    def dir0():  # image-0 cells query image 1
+        return direction_rows(st.scores.p0, st.patch_prob0, hw1, train1, m0, c.valid0, c.target0)
+
+    props, gt_valid, gt_target = jax.lax.cond(st.direction == 1, dir1, dir0)
+    n_train = jnp.minimum(candidate_rows(mask0_d8, mask1_d8), n_rows)
+    query, partner, valid, _ = sample_rows(key, props, gt_valid, gt_target, n_train, n_rows)
+    return TrainingRows(st.direction, query, partner, valid, jnp.sum(props.valid))

@@ -1,4 +1,7 @@
-"""Training-mode forward pass and loss (spec sections 11-13), static shapes throughout.
+"""Training-mode forward pass and loss (spec sections 11-13), static shapes throughout: the glue
+between the ground truth (`supervision`), the model's stages and the loss (`losses`). The coarse
+stage is the one inference uses (`matching.assignment.coarse_stage`), with the training policy
+next to it (`training_rows`: proposals over predicted + ground-truth patches, sampled rows).
 
 Differences from inference (as the official training path):
 * BatchNorm uses batch statistics (`model.train()`); both images of all pairs go through the
@@ -26,96 +29,6 @@ from ..losses import FineRows, adamatcher_loss
 from ..matching import assignment
 from ..supervision import GroundTruth, depth_ground_truth, homography_ground_truth
 
-TRAIN_FRACTION_NUM, TRAIN_FRACTION_DEN = 3, 10  # 0.3 of the candidates (integer arithmetic, exact)
-MAX_TRAIN_ROWS = 2500
-MIN_GT_PADS = 200
-
-
-class TrainProposals(NamedTuple):
-    """Dense training proposals of one direction: per query cell, its partner and validity."""
-
-    partner: jax.Array
-    score: jax.Array
-    valid: jax.Array
-
-
-def training_proposals(p, patch_prob, hw_rows, row_patches, col_mask, threshold: float) -> TrainProposals:
-    """Proposals (k, j) with patch probability > threshold over the training patches of the row image.
-
-    p [Lr, Lc] cell probabilities (columns = query cells); patch_prob [K, Lc] (clamped patch sums);
-    row_patches [K] bool: training patches of the row image; col_mask [Lc].
-    A column sums to one, so at most one patch exceeds 0.5 and the dense form is exact; the
-    partner cell is the most probable of the patch's 16 sub-cells (official max over sub-cells).
-    """
-    cm = col_mask.astype(patch_prob.dtype)
-    a = jnp.where(row_patches[:, None], patch_prob * cm[None, :], 0.0)
-    k_star = jnp.argmax(a, axis=0)
-    valid = jnp.max(a, axis=0) > threshold
-    t = assignment.to_patches(jax.lax.stop_gradient(p), hw_rows)  # [K, 16, Lc]
-    sub = jnp.take_along_axis(t, k_star[None, None, :], axis=0)[0] * cm[None, :]  # [16, Lc]
-    p_star = jnp.argmax(sub, axis=0)
-    score = jnp.max(sub, axis=0)
-    h, w = hw_rows
-    wp = w // assignment.PATCH
-    x = (k_star % wp) * assignment.PATCH + p_star % assignment.PATCH
-    y = (k_star // wp) * assignment.PATCH + p_star // assignment.PATCH
-    return TrainProposals((y * w + x).astype(jnp.int32), score, valid)
-
-
-def num_train_rows(l0: int, l1: int) -> int:
-    """Static number of fine rows: min(int(0.3 * max(L0, L1)), 2500) (the official bound without masks)."""
-    n = min(max(l0, l1) * TRAIN_FRACTION_NUM // TRAIN_FRACTION_DEN, MAX_TRAIN_ROWS)
-    if n <= MIN_GT_PADS:
-        raise ValueError(
-            f"images too small for training: {n} fine rows (0.3 x {max(l0, l1)} cells) must exceed the "
-            f"{MIN_GT_PADS} ground-truth pads (official assertion); use inputs of at least 256x256"
-        )
-    return n
-
-
-def candidate_rows(mask0_d8, mask1_d8):
-    """Traced row budget with masks: min(int(0.3 * min(valid area 0, valid area 1)), 2500), where
-    the valid area is (max column count) x (max row count) of the cell mask (official)."""
-
-    def area(m):
-        m = m.astype(jnp.int32)
-        return jnp.max(jnp.sum(m, 0)) * jnp.max(jnp.sum(m, 1))
-
-    n = jnp.minimum(area(mask0_d8), area(mask1_d8))
-    return jnp.minimum(n * TRAIN_FRACTION_NUM // TRAIN_FRACTION_DEN, MAX_TRAIN_ROWS)
-
-
-def sample_rows(key, proposals: TrainProposals, gt_valid, gt_target, n_train, rows: int):
-    """Fixed-size fine rows: predictions then ground-truth pads (official sampling, `jax.random`).
-
-    Predictions: all of them if n_pred <= n_train - 200, else n_train - 200 drawn with replacement;
-    pads: n_train - (predictions kept) drawn with replacement from the GT matches of the direction.
-    Returns (query [rows], partner [rows], valid [rows], is_pad [rows]).
-    """
-    n_pred = jnp.sum(proposals.valid).astype(jnp.int32)
-    n_gt = jnp.sum(gt_valid).astype(jnp.int32)
-    all_pred = n_pred <= n_train - MIN_GT_PADS
-    n_keep = jnp.where(all_pred, n_pred, n_train - MIN_GT_PADS)
-    k1, k2 = jax.random.split(key)
-    s = jnp.arange(rows, dtype=jnp.int32)
-    r_pred = jax.random.randint(k1, (rows,), 0, jnp.maximum(n_pred, 1))
-    r_gt = jax.random.randint(k2, (rows,), 0, jnp.maximum(n_gt, 1))
-    rank = jnp.where(all_pred, s, r_pred)
-    pidx = jnp.searchsorted(jnp.cumsum(proposals.valid.astype(jnp.int32)), rank + 1, side="left")
-    gidx = jnp.searchsorted(jnp.cumsum(gt_valid.astype(jnp.int32)), r_gt + 1, side="left")
-    lq = proposals.valid.shape[0]
-    pidx = jnp.minimum(pidx, lq - 1).astype(jnp.int32)
-    gidx = jnp.minimum(gidx, lq - 1).astype(jnp.int32)
-    is_pred = s < n_keep
-    is_pad = (~is_pred) & (s < n_train) & (n_gt > 0)
-    query = jnp.where(is_pred, pidx, gidx)
-    partner = jnp.where(is_pred, proposals.partner[pidx], gt_target[gidx])
-    return query, partner, is_pred | is_pad, is_pad
-
-
-def _pad_to(x, n, value=0):
-    return jnp.pad(x, (0, n - x.shape[0]), constant_values=value)
-
 
 class PairOutputs(NamedTuple):
     """Training-mode outputs of one pair (what the loss needs, plus diagnostics)."""
@@ -133,7 +46,8 @@ class PairOutputs(NamedTuple):
 
 
 def pair_forward(model, f8_0, f2_0, f8_1, f2_1, mask0, mask1, gt: GroundTruth, key, n_rows: int) -> PairOutputs:
-    """Everything after the backbone for one pair in training mode."""
+    """Everything after the backbone for one pair in training mode: the interaction module, the
+    shared coarse stage on predicted + ground-truth patches, the training rows and the refinement."""
     cfg = model.cfg
     (H0, W0), (H1, W1) = mask0.shape, mask1.shape
     hw0, hw1 = (H0 // 8, W0 // 8), (H1 // 8, W1 // 8)
@@ -142,37 +56,13 @@ def pair_forward(model, f8_0, f2_0, f8_1, f2_1, mask0, mask1, gt: GroundTruth, k
     m0_l0, m1_l0 = mask0[::32, ::32], mask1[::32, ::32]
     k_drop, k_rows = jax.random.split(key)
     inter = model.interact(f8_0, f8_1, m0_d8, m1_d8, key=k_drop)
-    scores = assignment.coarse_scores(inter.y0, inter.y1, cfg.temperature)
-    _, pred0 = assignment.covisible_patches(inter.cas0, m0_l0, cfg.cas_threshold, cfg.patch_fraction_threshold)
-    _, pred1 = assignment.covisible_patches(inter.cas1, m1_l0, cfg.cas_threshold, cfg.patch_fraction_threshold)
-    train0 = (pred0 | gt.patches0).reshape(-1)
-    train1 = (pred1 | gt.patches1).reshape(-1)
-    m0, m1 = m0_d8.reshape(-1), m1_d8.reshape(-1)
-    a1 = assignment.patch_probabilities(jax.lax.stop_gradient(scores.p1), hw0)
-    a0 = assignment.patch_probabilities(jax.lax.stop_gradient(scores.p0), hw1)
-    s1 = assignment.overlap_score(a1, train0, m1, cfg.conf_threshold)
-    s0 = assignment.overlap_score(a0, train1, m0, cfg.conf_threshold)
-    direction, scale = assignment.direction_and_scale(s0, s1, cfg.max_scale)
-    lq = max(l0, l1)
-    c = gt.coarse
-
-    def direction_rows(p, a, hw_rows, train_rows, col_mask, gt_valid, gt_target):
-        pr = training_proposals(p, a, hw_rows, train_rows, col_mask, cfg.conf_threshold)
-        props = TrainProposals(_pad_to(pr.partner, lq), _pad_to(pr.score, lq), _pad_to(pr.valid, lq, False))
-        return props, _pad_to(gt_valid, lq, False), _pad_to(gt_target, lq)
-
-    def dir1():  # image-1 cells query image 0
-        return direction_rows(scores.p1, a1, hw0, train0, m1, c.valid1, c.target1)
-
-    def dir0():  # image-0 cells query image 1
-        return direction_rows(scores.p0, a0, hw1, train1, m0, c.valid0, c.target0)
-
-    props, gt_valid, gt_target = jax.lax.cond(direction == 1, dir1, dir0)
-    n_train = jnp.minimum(candidate_rows(m0_d8, m1_d8), n_rows)
-    query, partner, valid, _ = sample_rows(k_rows, props, gt_valid, gt_target, n_train, n_rows)
-    d1 = direction == 1
-    cell0 = jnp.where(d1, partner, query)
-    cell1 = jnp.where(d1, query, partner)
+    st = assignment.coarse_stage(
+        inter.y0, inter.y1, inter.cas0, inter.cas1, m0_d8, m1_d8, m0_l0, m1_l0, cfg, extra_patches=(gt.patches0, gt.patches1)
+    )
+    r = assignment.training_rows(st, gt.coarse, m0_d8, m1_d8, k_rows, n_rows, cfg)
+    d1 = st.direction == 1
+    cell0 = jnp.where(d1, r.partner, r.query)
+    cell1 = jnp.where(d1, r.query, r.partner)
     fine = model.fine_module.refine(
         f2_0,
         f2_1,
@@ -182,18 +72,19 @@ def pair_forward(model, f8_0, f2_0, f8_1, f2_1, mask0, mask1, gt: GroundTruth, k
         jnp.minimum(cell1, l1 - 1),
         hw0[1],
         hw1[1],
-        direction,
-        scale,
-        jnp.sum(valid),
+        st.direction,
+        st.scale,
+        jnp.sum(r.valid),
         canvas_sizes=cfg.fine_canvas_sizes,
         chunk=cfg.fine_chunk,
         differentiable=True,
     )
     w_o = jnp.where(d1, hw0[1], hw1[1])
-    centre = 4.0 * jnp.stack([partner % w_o, partner // w_o], -1).astype(jnp.float32)
-    rows = FineRows(direction, query, centre, fine.rel, fine.std, valid)
-    has = jnp.any(train0) & jnp.any(train1)
-    return PairOutputs(inter.cas0, inter.cas1, scores.p0, scores.p1, rows, has, direction, scale, jnp.stack([s0, s1]), jnp.sum(props.valid))
+    centre = 4.0 * jnp.stack([r.partner % w_o, r.partner // w_o], -1).astype(jnp.float32)
+    rows = FineRows(st.direction, r.query, centre, fine.rel, fine.std, r.valid)
+    has = jnp.any(st.covis_patches0) & jnp.any(st.covis_patches1)
+    overlap = jnp.stack([st.overlap0, st.overlap1])
+    return PairOutputs(inter.cas0, inter.cas1, st.scores.p0, st.scores.p1, rows, has, st.direction, st.scale, overlap, r.num_proposals)
 
 
 def ground_truth_for(batch: dict, i_hw0, i_hw1, padding: str = "exclude"):
@@ -282,7 +173,7 @@ def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: b
     mask1 = batch.get("mask1", jnp.ones((B, H1, W1), bool)).astype(bool)
     sc0 = batch.get("scale0", jnp.ones((B, 2), jnp.float32))
     sc1 = batch.get("scale1", jnp.ones((B, 2), jnp.float32))
-    n_rows = num_train_rows(H0 * W0 // 64, H1 * W1 // 64)
+    n_rows = assignment.num_train_rows(H0 * W0 // 64, H1 * W1 // 64)
     gt_fn, gt_keys = ground_truth_for(batch, (H0, W0), (H1, W1), padding)
     gts = jax.lax.map(lambda b: gt_fn(b), {k: batch[k] for k in gt_keys})
     backbone = nnx.remat(lambda bb, x: bb(x)) if remat else (lambda bb, x: bb(x))
