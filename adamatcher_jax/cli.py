@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from pathlib import Path
@@ -200,9 +201,18 @@ def cmd_convert(args) -> int:
     from .convert import load_official, save_npz
 
     _check_writable(args.output, "weights")
-    model = load_official(args.checkpoint)
+    overrides = {}
+    for item in args.set or []:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set takes FIELD=VALUE, got {item!r}")
+        try:
+            overrides[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            overrides[key] = raw
+    model = load_official(args.checkpoint, overrides=overrides, log=_say)
     save_npz(model, args.output)
-    print(f"converted {args.checkpoint} -> {args.output}")
+    print(f"converted {args.checkpoint} -> {args.output}" + (f" with {overrides}" if overrides else ""))
     return 0
 
 
@@ -365,6 +375,12 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("convert", help="convert an official checkpoint to .npz (needs torch for .ckpt)")
     c.add_argument("checkpoint")
     c.add_argument("output")
+    c.add_argument(
+        "--set",
+        action="append",
+        metavar="FIELD=VALUE",
+        help="change a model config field in the output, e.g. inference_conf_threshold=0.3 (repeatable)",
+    )
     c.set_defaults(func=cmd_convert)
 
     x = sub.add_parser("export", help="write a jax.export artifact (StableHLO + weights) that runs with only jax installed")

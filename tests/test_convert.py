@@ -113,3 +113,17 @@ def test_saved_config_keeps_what_the_caller_asks_for(tmp_path):
     assert len(said) == 1 and "assignment='one_to_one' (saved 'adaptive')" in said[0] and "max_matches=77" in said[0]
     with pytest.raises(ValueError, match="unknown model config field 'assignmnet'"):
         convert.load_official(path, overrides={"assignmnet": "one_to_one"})
+
+
+def test_convert_sets_config_fields(tmp_path, capsys):
+    from adamatcher_jax.cli import main
+
+    src = tmp_path / "m.npz"
+    convert.save_npz(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), src)
+    out = tmp_path / "tuned.npz"
+    assert main(["convert", str(src), str(out), "--set", "inference_conf_threshold=0.25", "--set", "assignment=one_to_one"]) == 0
+    assert "inference_conf_threshold=0.25 (saved 0.5)" in capsys.readouterr().err
+    m = convert.load_official(out)
+    assert (m.cfg.inference_conf_threshold, m.cfg.assignment, m.cfg.d_model) == (0.25, "one_to_one", tiny().d_model)
+    assert main(["convert", str(src), str(out), "--set", "thresold=0.2"]) == 2
+    assert "unknown model config field 'thresold'" in capsys.readouterr().err
