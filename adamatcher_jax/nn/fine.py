@@ -30,6 +30,18 @@ class FineOutput(NamedTuple):
     std: jax.Array
 
 
+class FinePair(NamedTuple):
+    """What the refinement reads of one pair: the 1/2 feature maps f2_0 [H0/2, W0/2, C], f2_1, the
+    coarse tokens y0 [L0, Cc], y1 (after the interaction module) and the 1/8 grid widths w0, w1."""
+
+    f2_0: jax.Array
+    f2_1: jax.Array
+    y0: jax.Array
+    y1: jax.Array
+    w0: int
+    w1: int
+
+
 class FineIntermediates(NamedTuple):
     """Per-match tensors of the fine stage (for inspection and parity tests).
 
@@ -115,14 +127,9 @@ class FineModule(nnx.Module):
 
     def refine(
         self,
-        f2_0,
-        f2_1,
-        y0,
-        y1,
+        pair: FinePair,
         cell0,
         cell1,
-        w0: int,
-        w1: int,
         direction,
         scale,
         num_valid,
@@ -134,7 +141,7 @@ class FineModule(nnx.Module):
     ) -> FineOutput:
         """Refine K slots. Slots [0, num_valid) must hold the valid matches (invalid ones follow).
 
-        f2_i [H/2, W/2, C]; y_i [L_i, Cc]; cell_i [K] int32; direction [] int32; scale [] f32.
+        pair: `FinePair`; cell_i [K] int32; direction [] int32; scale [] f32.
         batch_axis: name of an enclosing vmap over pairs; the canvas and the number of chunks are
         then the batch's maximum, so the switch and the loop stay unbatched (one canvas computed).
         """
@@ -144,7 +151,8 @@ class FineModule(nnx.Module):
         kp = n_chunks * chunk
         c0 = jnp.pad(cell0, (0, kp - k))
         c1 = jnp.pad(cell1, (0, kp - k))
-        args = (f2_0, f2_1, y0, y1)
+        args = (pair.f2_0, pair.f2_1, pair.y0, pair.y1)
+        w0, w1 = pair.w0, pair.w1
 
         def branch(canvas):
             def run():

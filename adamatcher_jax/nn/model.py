@@ -16,7 +16,7 @@ from ..matching import assignment
 from ..matching.position import sine_position_table
 from ..types import Features, Intermediates, Matches
 from .backbone import ResNetFPN
-from .fine import FineModule
+from .fine import FineModule, FinePair
 from .interaction import FeatureInteraction
 from .layers import compute_dtype
 
@@ -120,14 +120,9 @@ class AdaMatcher(nnx.Module):
         slots, num = assignment.select_slots(coarse.proposals, cfg.max_matches)
         w0, w1 = W0 // 8, W1 // 8
         fine = self.fine_module.refine(
-            feats.f2_0,
-            feats.f2_1,
-            inter.y0,
-            inter.y1,
+            FinePair(feats.f2_0, feats.f2_1, inter.y0, inter.y1, w0, w1),
             slots.cell0,
             slots.cell1,
-            w0,
-            w1,
             coarse.direction,
             coarse.scale,
             jnp.minimum(num, slots.valid.shape[0]),

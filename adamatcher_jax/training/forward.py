@@ -27,6 +27,7 @@ from flax import nnx
 
 from ..losses import FineRows, adamatcher_loss
 from ..matching import assignment
+from ..nn.fine import FinePair
 from ..supervision import GroundTruth, depth_ground_truth, homography_ground_truth
 
 
@@ -64,14 +65,9 @@ def pair_forward(model, f8_0, f2_0, f8_1, f2_1, mask0, mask1, gt: GroundTruth, k
     cell0 = jnp.where(d1, r.partner, r.query)
     cell1 = jnp.where(d1, r.query, r.partner)
     fine = model.fine_module.refine(
-        f2_0,
-        f2_1,
-        inter.y0,
-        inter.y1,
+        FinePair(f2_0, f2_1, inter.y0, inter.y1, hw0[1], hw1[1]),
         jnp.minimum(cell0, l0 - 1),
         jnp.minimum(cell1, l1 - 1),
-        hw0[1],
-        hw1[1],
         st.direction,
         st.scale,
         jnp.sum(r.valid),
