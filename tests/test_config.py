@@ -44,5 +44,11 @@ def test_every_shipped_run_config_loads_and_a_typo_is_refused(tmp_path):
     with pytest.raises(KeyError, match="'optim.gama'"):
         load_config(bad)
     # optimizer fields a file may leave out can still be set from the command line; free-form sections stay free
-    cfg = load_config(None, ["optim.gamma=0.25", "model.overrides.d_model=64"])
-    assert cfg["optim"]["gamma"] == 0.25 and cfg["model"]["overrides"] == {"d_model": 64}
+    cfg = load_config(None, ["optim.gamma=0.25", "model.overrides.d_model=64", "optim.lr=1", "train.data_parallel=false"])
+    assert cfg["optim"]["gamma"] == 0.25 and cfg["model"]["overrides"] == {"d_model": 64} and cfg["optim"]["lr"] == 1
+    # a value of the wrong type is refused at once, naming the key and the expected type
+    with pytest.raises(ValueError, match=r"'train.steps' must be of type int \(like 1000\), got 'abc'"):
+        load_config(None, ["train.steps=abc"])
+    bad.write_text(json.dumps({"data": {"size": "256"}}))
+    with pytest.raises(ValueError, match="bad.json: config key 'data.size' must be of type int"):
+        load_config(bad)

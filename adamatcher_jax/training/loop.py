@@ -81,6 +81,26 @@ def _known(section: str, d: dict) -> set | None:
     return set(d) if section in ("", "model", "data", "train") else None
 
 
+ANY_TYPE = {"train.data_parallel", "train.tensorboard", "data.images"}  # "auto" or a bool; a folder or a list
+
+
+def _check_type(name: str, old, new):
+    """A value must have its default's type (an int where a float is expected is fine; keys whose
+    default is None, and those in ANY_TYPE, take anything)."""
+    if old is None or name in ANY_TYPE:
+        return
+    ok = {
+        bool: lambda v: isinstance(v, bool),
+        int: lambda v: isinstance(v, int) and not isinstance(v, bool),
+        float: lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
+        str: lambda v: isinstance(v, str),
+        list: lambda v: isinstance(v, list),
+        dict: lambda v: isinstance(v, dict),
+    }.get(type(old))
+    if ok is not None and not ok(new):
+        raise ValueError(f"config key {name!r} must be of type {type(old).__name__} (like {old!r}), got {new!r}")
+
+
 def merge(base: dict, over: dict, where: str = "") -> dict:
     """`over` (a config file's JSON) on top of `base`; keys starting with `_` are comments. An
     unknown key is an error naming it and the known ones (a typo must not be silently ignored)."""
@@ -95,6 +115,8 @@ def merge(base: dict, over: dict, where: str = "") -> dict:
         if isinstance(v, dict) and isinstance(out.get(k), dict) and k != "overrides":
             out[k] = merge(out[k], v, name)
         else:
+            if known is not None and k in out:
+                _check_type(name, out[k], v)
             out[k] = v
     return out
 
@@ -119,6 +141,8 @@ def apply_overrides(cfg: dict, items) -> dict:
         known = _known(".".join(keys[:-1]), d)
         if known is not None and keys[-1] not in known:
             raise KeyError(f"unknown config key {path!r} (known: {', '.join(sorted(known))})")
+        if known is not None and keys[-1] in d:
+            _check_type(path, d[keys[-1]], value)
         d[keys[-1]] = value
     return cfg
 
@@ -135,8 +159,8 @@ def load_config(path=None, overrides=None) -> dict:
             raise ValueError(f"config {p} is not valid JSON: {e}") from e
         try:
             cfg = merge(DEFAULTS, raw)
-        except KeyError as e:
-            raise KeyError(f"{p}: {e.args[0]}") from None
+        except (KeyError, ValueError) as e:
+            raise type(e)(f"{p}: {e.args[0]}") from None
     return apply_overrides(cfg, overrides)
 
 
