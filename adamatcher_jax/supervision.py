@@ -240,21 +240,31 @@ def _check_padding(padding):
 # ------------------------------------------------------------------ depth + pose
 
 
+class DepthView(NamedTuple):
+    """One image of a depth + pose pair, as the ground truth reads it.
+
+    depth [Hd, Wd]: depth of the ORIGINAL image (0 = invalid). The in-image test uses this array's
+        size; the official readers zero-pad MegaDepth depth to 2000x2000.
+    K [3, 3]: intrinsics of the original image.
+    scale [2]: (w_orig / w_input, h_orig / h_input), default 1.
+    size [2]: (w, h) of the unpadded resized content (`scale_wh`), default (W, H) of the input.
+    mask_d8 [H/8, W/8] bool: valid 1/8 cells of a padded input (None = all valid).
+    """
+
+    depth: jax.Array
+    K: jax.Array
+    scale: jax.Array | None = None
+    size: jax.Array | None = None
+    mask_d8: jax.Array | None = None
+
+
 def depth_ground_truth(
     hw0,
     hw1,
-    depth0,
-    depth1,
-    K0,
-    K1,
+    view0: DepthView,
+    view1: DepthView,
     T_0to1,
     T_1to0=None,
-    scale0=None,
-    scale1=None,
-    size0=None,
-    size1=None,
-    mask0_d8=None,
-    mask1_d8=None,
     *,
     padding: str = "exclude",
     epipolar_threshold: float = 1e-4,
@@ -264,15 +274,13 @@ def depth_ground_truth(
     """Ground truth of one pair from depth maps and the relative pose (official `spvs_instance_gt2`).
 
     hw0, hw1: (H, W) of the model inputs (static, multiples of 32).
-    depth0/1 [Hd, Wd]: depth of the ORIGINAL images (0 = invalid). The in-image test uses this
-        array's size; the official readers zero-pad MegaDepth depth to 2000x2000.
-    K0/K1 [3, 3]: intrinsics of the original images; T_0to1 [4, 4]; T_1to0 defaults to its inverse.
-    scale0/1 [2]: (w_orig / w_input, h_orig / h_input), default 1.
-    size0/1 [2]: (w, h) of the unpadded resized content (`scale_wh`), default (W, H) of the input.
-    mask0_d8/1 [H/8, W/8] bool: valid 1/8 cells of padded inputs (None = all valid).
+    view0, view1: `DepthView` (depth, intrinsics, scale, content size, cell mask) of each image.
+    T_0to1 [4, 4] (or [3, 4]); T_1to0 defaults to its inverse.
     fallback: derive an empty direction from the other one (official); costs one epipolar
         distance per (target cell, source point) pair when it triggers.
     """
+    depth0, K0, scale0, size0, mask0_d8 = view0
+    depth1, K1, scale1, size1, mask1_d8 = view1
     _check_hw("hw0", hw0)
     _check_hw("hw1", hw1)
     _check_padding(padding)

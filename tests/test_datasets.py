@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from adamatcher_jax import geometry as G
-from adamatcher_jax.supervision import depth_ground_truth, homography_ground_truth
+from adamatcher_jax.supervision import DepthView, depth_ground_truth, homography_ground_truth
 from adamatcher_jax.training.datasets import MegaDepthPairs, ScanNetPairs, read_depth, scene_list
 from adamatcher_jax.training.loop import build_data, load_config
 
@@ -63,10 +63,9 @@ def _input_homography(H, item):
 def _assert_same_ground_truth(item, H):
     hw0, hw1 = item["image0"].shape[:2], item["image1"].shape[:2]
     m0, m1 = item.get("mask0"), item.get("mask1")
-    gd = depth_ground_truth(
-        hw0, hw1, item["depth0"], item["depth1"], item["K0"], item["K1"], item["T_0to1"], item["T_1to0"],
-        item["scale0"], item["scale1"], item["size0"], item["size1"], m0[::8, ::8], m1[::8, ::8],
-    )  # fmt: skip
+    v0 = DepthView(item["depth0"], item["K0"], item["scale0"], item["size0"], m0[::8, ::8])
+    v1 = DepthView(item["depth1"], item["K1"], item["scale1"], item["size1"], m1[::8, ::8])
+    gd = depth_ground_truth(hw0, hw1, v0, v1, item["T_0to1"], item["T_1to0"])
     gh = homography_ground_truth(_input_homography(H, item).astype(np.float32), hw0, hw1, m0, m1)
     sizes = (item["size1"], item["size0"])  # (w, h) of the content each direction lands in
     for d, (va, vb, ta, tb) in enumerate(

@@ -7,7 +7,7 @@ import pytest
 
 from adamatcher_jax import geometry as G
 from adamatcher_jax.losses import FineRows, adamatcher_loss, focal
-from adamatcher_jax.supervision import depth_ground_truth, homography_ground_truth
+from adamatcher_jax.supervision import DepthView, depth_ground_truth, homography_ground_truth
 
 S = 128  # image side: 16x16 cells, 4x4 patches
 
@@ -70,7 +70,7 @@ def _plane_scene():
 
 def test_plane_depth_equals_plane_homography():
     K, T, depth0, depth1, H = _plane_scene()
-    gd = depth_ground_truth((S, S), (S, S), depth0, depth1, K, K, T)
+    gd = depth_ground_truth((S, S), (S, S), DepthView(depth0, K), DepthView(depth1, K), T)
     gh = homography_ground_truth(H, (S, S), (S, S))
     a, b = gd.coarse, gh.coarse
     assert int(gd.num0) > 50 and int(gd.num1) > 50
@@ -104,7 +104,7 @@ def test_padded_cells_are_never_positives():
     K, T, depth0, depth1, _ = _plane_scene()
     d8 = np.ones((S // 8, S // 8), bool)
     d8[:, -4:] = False
-    gd = depth_ground_truth((S, S), (S, S), depth0, depth1, K, K, T, mask0_d8=d8, mask1_d8=d8)
+    gd = depth_ground_truth((S, S), (S, S), DepthView(depth0, K, mask_d8=d8), DepthView(depth1, K, mask_d8=d8), T)
     assert not np.asarray(gd.coarse.valid0)[~d8.reshape(-1)].any()
     # ... while the official quirk gives every padded cell the target of pixel (0, 0)
     shift = np.array([[1.0, 0, 20], [0, 1.0, 20], [0, 0, 1]])
@@ -137,7 +137,7 @@ def _random_loss_inputs(gt, key=0):
 def test_degenerate_inputs_give_empty_targets_and_finite_loss(kind):
     K, T, depth0, depth1, _ = _plane_scene()
     if kind == "no_depth":
-        gt = depth_ground_truth((S, S), (S, S), np.zeros_like(depth0), np.zeros_like(depth1), K, K, T)
+        gt = depth_ground_truth((S, S), (S, S), DepthView(np.zeros_like(depth0), K), DepthView(np.zeros_like(depth1), K), T)
     else:
         gt = homography_ground_truth(np.array([[1.0, 0, 5000], [0, 1, 0], [0, 0, 1]]), (S, S), (S, S))
     assert int(gt.num0) == 0 and int(gt.num1) == 0

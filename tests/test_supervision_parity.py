@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from adamatcher_jax.losses import FineRows, adamatcher_loss
-from adamatcher_jax.supervision import GroundTruth, LevelMatches, conf_matrix0, conf_matrix1, depth_ground_truth
+from adamatcher_jax.supervision import DepthView, GroundTruth, LevelMatches, conf_matrix0, conf_matrix1, depth_ground_truth
 
 from .conftest import REFERENCE, require
 
@@ -21,11 +21,14 @@ def load(name):
 def ours(z):
     hw0 = z["input.image0_rgb_u8"].shape[:2]
     hw1 = z["input.image1_rgb_u8"].shape[:2]
-    kw = {}
-    if "input.mask0_d8" in z:
-        kw = dict(mask0_d8=z["input.mask0_d8"][0], mask1_d8=z["input.mask1_d8"][0])
-    args = [z[f"input.{k}"][0] for k in ("depth0", "depth1", "K0", "K1", "T_0to1", "T_1to0", "scale0", "scale1", "scale_wh0", "scale_wh1")]
-    return depth_ground_truth(hw0, hw1, *args, padding="official", **kw)
+    views = [
+        DepthView(
+            *(z[f"input.{k}{i}"][0] for k in ("depth", "K", "scale", "scale_wh")),
+            z[f"input.mask{i}_d8"][0] if "input.mask0_d8" in z else None,
+        )
+        for i in (0, 1)
+    ]
+    return depth_ground_truth(hw0, hw1, *views, z["input.T_0to1"][0], z["input.T_1to0"][0], padding="official")
 
 
 @pytest.fixture(scope="module")

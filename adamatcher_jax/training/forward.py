@@ -28,7 +28,7 @@ from flax import nnx
 from ..losses import FineRows, adamatcher_loss
 from ..matching import assignment
 from ..nn.fine import FinePair
-from ..supervision import GroundTruth, depth_ground_truth, homography_ground_truth
+from ..supervision import DepthView, GroundTruth, depth_ground_truth, homography_ground_truth
 
 
 class PairOutputs(NamedTuple):
@@ -100,23 +100,9 @@ def ground_truth_for(batch: dict, i_hw0, i_hw1, padding: str = "exclude"):
         def fn(b):
             m0 = b.get("mask0")
             m1 = b.get("mask1")
-            return depth_ground_truth(
-                i_hw0,
-                i_hw1,
-                b["depth0"],
-                b["depth1"],
-                b["K0"],
-                b["K1"],
-                b["T_0to1"],
-                b.get("T_1to0"),
-                b.get("scale0"),
-                b.get("scale1"),
-                b.get("size0"),
-                b.get("size1"),
-                None if m0 is None else m0[::8, ::8],
-                None if m1 is None else m1[::8, ::8],
-                padding=padding,
-            )
+            view0 = DepthView(b["depth0"], b["K0"], b.get("scale0"), b.get("size0"), None if m0 is None else m0[::8, ::8])
+            view1 = DepthView(b["depth1"], b["K1"], b.get("scale1"), b.get("size1"), None if m1 is None else m1[::8, ::8])
+            return depth_ground_truth(i_hw0, i_hw1, view0, view1, b["T_0to1"], b.get("T_1to0"), padding=padding)
 
         keys = ["depth0", "depth1", "K0", "K1", "T_0to1", "T_1to0", "scale0", "scale1", "size0", "size1", "mask0", "mask1"]
     else:
