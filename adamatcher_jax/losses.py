@@ -115,27 +115,31 @@ def refinement_loss(rows: FineRows, gt: GroundTruth, w0: int, w1: int, scale0, s
     return loss, n_keep, n_corr
 
 
-def adamatcher_loss(
-    cas0,
-    cas1,
-    p0,
-    p1,
-    rows: FineRows,
-    gt: GroundTruth,
-    has_patches,
-    mask0_d8=None,
-    mask1_d8=None,
-    scale0=None,
-    scale1=None,
-):
-    """Total official loss of one pair and all its terms.
+class LossInputs(NamedTuple):
+    """The predictions of one pair the loss reads.
 
     cas0 [h0, w0], cas1: co-visibility probabilities; p0 [L1, L0], p1 [L0, L1]: coarse softmaxes;
     rows: the fine rows (training matches); has_patches []: both images have a (predicted or GT)
     co-visible patch -- otherwise the total is L_cas alone (weight 1), as official.
+    """
+
+    cas0: jax.Array
+    cas1: jax.Array
+    p0: jax.Array
+    p1: jax.Array
+    rows: FineRows
+    has_patches: jax.Array
+
+
+def adamatcher_loss(pred: LossInputs, gt: GroundTruth, mask0_d8=None, mask1_d8=None, scale0=None, scale1=None):
+    """Total official loss of one pair and all its terms.
+
+    pred: `LossInputs`; gt: `supervision.GroundTruth`; mask_d8 [h, w] bool: valid cells of padded
+    inputs; scale0/1 [2]: input -> original pixels.
     Returns (total, terms) with terms cas0, cas1, cas, matching, matching_direction, refine,
     refine_dir0, refine_dir1, fine_rows, fine_correct.
     """
+    cas0, cas1, p0, p1, rows, has_patches = pred
     h0, w0 = cas0.shape
     h1, w1 = cas1.shape
     m0 = jnp.ones((h0, w0), bool) if mask0_d8 is None else jnp.asarray(mask0_d8, bool)

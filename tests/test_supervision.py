@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from adamatcher_jax import geometry as G
-from adamatcher_jax.losses import FineRows, adamatcher_loss, focal
+from adamatcher_jax.losses import FineRows, LossInputs, adamatcher_loss, focal
 from adamatcher_jax.supervision import DepthView, depth_ground_truth, homography_ground_truth
 
 S = 128  # image side: 16x16 cells, 4x4 patches
@@ -144,10 +144,10 @@ def test_degenerate_inputs_give_empty_targets_and_finite_loss(kind):
     assert not np.asarray(gt.covis0).any() and not np.asarray(gt.patches1).any()
     cas0, cas1, p0, p1, rows = _random_loss_inputs(gt)
     for has in (True, False):
-        total, terms = adamatcher_loss(cas0, cas1, p0, p1, rows, gt, has)
+        total, terms = adamatcher_loss(LossInputs(cas0, cas1, p0, p1, rows, has), gt)
         assert np.isfinite(float(total)) and float(total) > 0
         assert float(terms["refine"]) == 0.0 and int(terms["fine_correct"]) == 0
-    g = jax.grad(lambda c: adamatcher_loss(c, cas1, p0, p1, rows, gt, True)[0])(jnp.asarray(cas0))
+    g = jax.grad(lambda c: adamatcher_loss(LossInputs(c, cas1, p0, p1, rows, True), gt)[0])(jnp.asarray(cas0))
     assert np.isfinite(np.asarray(g)).all()
 
 

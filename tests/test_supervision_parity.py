@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from adamatcher_jax.losses import FineRows, adamatcher_loss
+from adamatcher_jax.losses import FineRows, LossInputs, adamatcher_loss
 from adamatcher_jax.supervision import DepthView, GroundTruth, LevelMatches, conf_matrix0, conf_matrix1, depth_ground_truth
 
 from .conftest import REFERENCE, require
@@ -114,13 +114,8 @@ def fixture_loss(z, lz, gt, variant):
     if "input.mask0_d8" in z:
         masks = dict(mask0_d8=z["input.mask0_d8"][0], mask1_d8=z["input.mask1_d8"][0])
     _, terms = adamatcher_loss(
-        lz[src + "cas_score0"][0],
-        lz[src + "cas_score1"][0],
-        p0,
-        p1,
-        rows,
+        LossInputs(lz[src + "cas_score0"][0], lz[src + "cas_score1"][0], p0, p1, rows, has),
         gt,
-        has,
         scale0=z["input.scale0"][0],
         scale1=z["input.scale1"][0],
         **masks,

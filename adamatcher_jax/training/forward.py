@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from ..losses import FineRows, adamatcher_loss
+from ..losses import FineRows, LossInputs, adamatcher_loss
 from ..matching import assignment
 from ..nn.fine import FinePair
 from ..supervision import DepthView, GroundTruth, depth_ground_truth, homography_ground_truth
@@ -34,12 +34,7 @@ from ..supervision import DepthView, GroundTruth, depth_ground_truth, homography
 class PairOutputs(NamedTuple):
     """Training-mode outputs of one pair (what the loss needs, plus diagnostics)."""
 
-    cas0: jax.Array
-    cas1: jax.Array
-    p0: jax.Array
-    p1: jax.Array
-    rows: FineRows
-    has_patches: jax.Array
+    loss: LossInputs
     direction: jax.Array
     scale: jax.Array
     overlap: jax.Array
@@ -80,7 +75,8 @@ def pair_forward(model, f8_0, f2_0, f8_1, f2_1, mask0, mask1, gt: GroundTruth, k
     rows = FineRows(st.direction, r.query, centre, fine.rel, fine.std, r.valid)
     has = jnp.any(st.covis_patches0) & jnp.any(st.covis_patches1)
     overlap = jnp.stack([st.overlap0, st.overlap1])
-    return PairOutputs(inter.cas0, inter.cas1, st.scores.p0, st.scores.p1, rows, has, st.direction, st.scale, overlap, r.num_proposals)
+    pred = LossInputs(inter.cas0, inter.cas1, st.scores.p0, st.scores.p1, rows, has)
+    return PairOutputs(pred, st.direction, st.scale, overlap, r.num_proposals)
 
 
 def ground_truth_for(batch: dict, i_hw0, i_hw1, padding: str = "exclude"):
@@ -170,9 +166,7 @@ def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: b
     def one(xs):
         a, b_, c_, d, m0, m1, s0, s1, gt, k = xs
         out = pair_forward(model, a, b_, c_, d, m0, m1, gt, k, n_rows)
-        total, terms = adamatcher_loss(
-            out.cas0, out.cas1, out.p0, out.p1, out.rows, gt, out.has_patches, m0[::8, ::8], m1[::8, ::8], s0, s1
-        )
+        total, terms = adamatcher_loss(out.loss, gt, m0[::8, ::8], m1[::8, ::8], s0, s1)
         diag = {"direction": out.direction, "scale": out.scale, "overlap": out.overlap, "num_proposals": out.num_proposals}
         return total, terms, diag
 
