@@ -1,0 +1,188 @@
+"""The benchmark runner: matchers behind one interface (`SIFTMatcher`, `AdaMatcherMatcher`) and
+`evaluate(pairs, matcher, out_dir)`, which matches every pair once (predictions cached as .npz per
+pair under out_dir/predictions), computes the metrics and writes `summary.json` with the matcher
+settings, the protocol and the software versions. An output directory written with other settings
+is refused unless `overwrite=True`."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..progress import Progress
+from . import metrics
+from .reports import describe
+
+
+class SIFTMatcher:
+    """OpenCV SIFT + ratio test, the classical baseline (shared/data/BASELINES.md settings)."""
+
+    def __init__(self, features: int = 8000, ratio: float = 0.8, max_matches: int = 1024):
+        self.features, self.ratio, self.max_matches = features, ratio, max_matches
+        self.sift = cv2.SIFT_create(nfeatures=features)
+
+    @property
+    def settings(self):
+        return {"matcher": "opencv-sift", "features": self.features, "ratio": self.ratio, "max_matches": self.max_matches}
+
+    def __call__(self, path0, path1):
+        g0 = cv2.imread(str(path0), cv2.IMREAD_GRAYSCALE)
+        g1 = cv2.imread(str(path1), cv2.IMREAD_GRAYSCALE)
+        if g0 is None or g1 is None:
+            raise ValueError(f"cannot read {path0 if g0 is None else path1}")
+        kp0, d0 = self.sift.detectAndCompute(g0, None)
+        kp1, d1 = self.sift.detectAndCompute(g1, None)
+        if d0 is None or d1 is None or len(kp0) < 2 or len(kp1) < 2:
+            return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
+        knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2)
+        good = [
+            (m.distance / max(n.distance, 1e-12), m) for m, n in (x for x in knn if len(x) == 2) if m.distance < self.ratio * n.distance
+        ]
+        good.sort(key=lambda x: x[1].distance)  # most confident = smallest descriptor distance
+        good = good[: self.max_matches]
+        k0 = np.array([kp0[m.queryIdx].pt for _, m in good], np.float32).reshape(-1, 2)
+        k1 = np.array([kp1[m.trainIdx].pt for _, m in good], np.float32).reshape(-1, 2)
+        return k0, k1, np.array([1 - r for r, _ in good], np.float32)
+
+
+class AdaMatcherMatcher:
+    """Our model behind the same interface (keypoints in original pixels)."""
+
+    def __init__(
+        self,
+        weights,
+        resize: int | None = 832,
+        square: bool = True,
+        max_matches: int = 4096,
+        assignment: str = "adaptive",
+        compute_dtype: str = "float32",
+    ):
+        from ..config import AdaMatcherConfig
+        from ..convert import load_official
+        from ..matcher import Matcher
+
+        model = load_official(
+            weights, AdaMatcherConfig(max_matches=max_matches, compute_dtype=compute_dtype), overrides={"assignment": assignment}
+        )
+        self.weights = str(weights)
+        self.resize, self.square, self.assignment = resize, square, assignment
+        self.cfg = model.cfg
+        self.matcher = Matcher(model)
+
+    @property
+    def settings(self):
+        digest = hashlib.sha256(Path(self.weights).read_bytes()).hexdigest()[:16]
+        return {
+            "matcher": "adamatcher-jax",
+            "weights": Path(self.weights).name,
+            "weights_sha256": digest,
+            "resize": self.resize,
+            "square": self.square,
+            "assignment": self.assignment,
+            "model": self.cfg.to_dict(),
+        }
+
+    def __call__(self, path0, path1):
+        r = self.matcher.match(str(path0), str(path1), resize=self.resize, square=self.square)
+        return r.keypoints0, r.keypoints1, r.confidence
+
+
+# ------------------------------------------------------------------ runner
+
+
+def versions() -> dict:
+    import jax
+
+    out = {
+        "python": sys.version.split()[0],
+        "numpy": np.__version__,
+        "opencv": cv2.__version__,
+        "jax": jax.__version__,
+        "platform": platform.platform(),
+    }
+    try:
+        import flax
+
+        out["flax"] = flax.__version__
+    except ImportError:
+        pass
+    from .. import __version__
+
+    out["adamatcher_jax"] = __version__
+    return out
+
+
+def evaluate(
+    pairs, matcher, out_dir, *, benchmark: str, protocol: dict | None = None, overwrite: bool = False, progress: bool = True
+) -> dict:
+    """Match and score every pair; returns (and writes) the summary with per-pair results."""
+    out = Path(out_dir)
+    protocol = {"ransac_pose_px": 0.5, "ransac_conf": 0.99999, "ransac_homography_px": 3.0, "ransac_runs": 1, **(protocol or {})}
+    settings = {"benchmark": benchmark, "matcher": matcher.settings, "protocol": protocol}
+    stamp = out / "settings.json"
+    if stamp.exists() and not overwrite:
+        old = json.loads(stamp.read_text())
+        if old != json.loads(json.dumps(settings)):
+            raise ValueError(f"{out} holds results of other settings (see {stamp}); use another directory or overwrite=True")
+    out.mkdir(parents=True, exist_ok=True)
+    stamp.write_text(json.dumps(settings, indent=2, sort_keys=True))
+    cache = out / "predictions"
+    cache.mkdir(exist_ok=True)
+    per_pair = []
+    bar = Progress(len(pairs), unit="pairs") if progress else None
+    corner, mmas, pose_errs, precs = [], [], [], []
+    for i, p in enumerate(pairs):
+        f = cache / (hashlib.sha1(p.id.encode()).hexdigest()[:16] + ".npz")
+        if f.exists() and not overwrite:
+            z = np.load(f)
+            k0, k1, conf, secs = z["k0"], z["k1"], z["conf"], float(z["seconds"])
+        else:
+            t = time.perf_counter()
+            k0, k1, conf = matcher(p.image0, p.image1)
+            secs = time.perf_counter() - t
+            np.savez(f, k0=k0, k1=k1, conf=conf, seconds=secs, id=p.id)
+        rec = {"id": p.id, "matches": int(len(k0)), "seconds": secs}
+        if p.kind == "homography":
+            hw = cv2.imread(str(p.image0), cv2.IMREAD_GRAYSCALE).shape[:2]
+            H = metrics.estimate_homography(k0, k1, protocol["ransac_homography_px"])
+            e = metrics.corner_error(H, p.H_0to1, hw)
+            m = metrics.mma(k0, k1, p.H_0to1)
+            corner.append(e)
+            mmas.append(m)
+            rec.update(corner_error=e, **m)
+        else:
+            e = metrics.pose_error(
+                k0, k1, p.K0, p.K1, p.T_0to1, protocol["ransac_pose_px"], protocol["ransac_conf"], protocol["ransac_runs"]
+            )
+            pr = metrics.epipolar_precision(k0, k1, p.T_0to1, p.K0, p.K1)
+            pose_errs.append(e)
+            precs.append(pr)
+            rec.update(pose_error=e, **pr)
+        per_pair.append(rec)
+        if bar:
+            bar.update(i + 1)
+    if bar:
+        bar.close()
+    figures = {}
+    if corner:
+        figures.update(metrics.homography_summary(corner, mmas))
+    if pose_errs:
+        figures.update(metrics.pose_summary(pose_errs, precs))
+    figures["mean_matches"] = float(np.mean([r["matches"] for r in per_pair])) if per_pair else 0.0
+    summary = {
+        **settings,
+        "caption": describe(settings),
+        "pairs": len(pairs),
+        "metrics": figures,
+        "versions": versions(),
+        "per_pair": per_pair,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    return summary
