@@ -50,17 +50,18 @@ class Proposals(NamedTuple):
     valid: jax.Array
 
 
-class CoarseResult(NamedTuple):
-    """Coarse stage of one pair (spec 8.1-8.4).
+class CoarseStage(NamedTuple):
+    """The part of the coarse module that inference and training share (spec 8.1-8.3).
 
+    scores: `CoarseScores`.
     covis_cells0 [h0, w0], covis_cells1 bool: cas > cas_threshold.
-    covis_patches0 [h0/4, w0/4], covis_patches1 bool: co-visible 1/32 patches.
+    covis_patches0 [h0/4, w0/4], covis_patches1 bool: the co-visible 1/32 patches the overlap
+        scores use -- predicted at inference, predicted or ground truth in training.
     patch_prob1 [K0, L1]: A1, P1 summed over the 16 sub-cells of each image-0 patch (clamped).
     patch_prob0 [K1, L0]: A0, the same for P0 over image-1 patches.
     overlap0, overlap1 []: s0, s1 (cells captured per matched patch).
     direction [] int32: 1 if image-1 cells query image 0 (image 1 is the larger-scale one), else 0.
     scale [] float32: clamp(ratio of overlap scores, 1, max_scale).
-    proposals: `Proposals` of that direction.
     """
 
     scores: CoarseScores
@@ -74,7 +75,12 @@ class CoarseResult(NamedTuple):
     overlap1: jax.Array
     direction: jax.Array
     scale: jax.Array
-    proposals: Proposals
+
+
+# the coarse module at inference: the fields of CoarseStage, then the proposals of the direction
+CoarseResult = NamedTuple("CoarseResult", [*CoarseStage.__annotations__.items(), ("proposals", Proposals)])
+CoarseResult.__doc__ = """Coarse stage of one pair at inference (spec 8.1-8.4): the fields of `CoarseStage`
+(on the predicted co-visible patches) and `proposals`, the `Proposals` of the chosen direction."""
 
 
 def coarse_scores(y0, y1, temperature: float) -> CoarseScores:
@@ -158,26 +164,6 @@ def dense_proposals(p, row_covis_cells, col_mask, k: int, threshold: float):
 
 def _pad(x, n, value=0):
     return jnp.pad(x, (0, n - x.shape[0]), constant_values=value)
-
-
-class CoarseStage(NamedTuple):
-    """The part of the coarse module that inference and training share (spec 8.1-8.3).
-
-    covis_patches0/1: the patches the overlap scores use -- predicted at inference, predicted or
-    ground truth in training. Fields as in `CoarseResult`.
-    """
-
-    scores: CoarseScores
-    covis_cells0: jax.Array
-    covis_cells1: jax.Array
-    covis_patches0: jax.Array
-    covis_patches1: jax.Array
-    patch_prob1: jax.Array
-    patch_prob0: jax.Array
-    overlap0: jax.Array
-    overlap1: jax.Array
-    direction: jax.Array
-    scale: jax.Array
 
 
 def coarse_stage(y0, y1, cas0, cas1, mask0_d8, mask1_d8, mask0_l0, mask1_l0, cfg, *, extra_patches=None) -> CoarseStage:
