@@ -47,6 +47,13 @@ def main() -> int:
         "each table names the equivalent `adamatcher-jax eval` commands and the settings of each row.",
         "",
     ]
+    if a.weights == str(DEFAULT_MODEL):
+        lines += [
+            "The bundled model's proposal threshold (0.2 in its saved config, official 0.5) was chosen on the homography "
+            "split of this data among 0.5 / 0.3 / 0.2 / 0.1 (`docs/NOTES.md`, session 5): its homography figures are "
+            "tuned on the pairs they are reported on; Strecha and ScanNet were not used to choose.",
+            "",
+        ]
     w = "" if a.weights == str(DEFAULT_MODEL) else f" --weights {a.weights}"
     cli = {
         "homography": "adamatcher-jax eval homography --data ../shared/data",

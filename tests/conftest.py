@@ -62,3 +62,14 @@ def pair_inputs(z):
     if "input.mask0" in z:
         kw = dict(mask0=z["input.mask0"], mask1=z["input.mask1"], scale0=z["input.scale0"][0], scale1=z["input.scale1"][0])
     return im0, im1, kw
+
+
+def assert_same_matches(k0, k1, r0, r1, atol=1e-3):
+    """The same set of matches (slots with equal confidence may come in another order)."""
+
+    def order(a, b):
+        return np.lexsort(np.round(np.concatenate([a, b], 1), 1).T[::-1])
+
+    i, j = order(k0, k1), order(r0, r1)
+    np.testing.assert_allclose(k0[i], r0[j], atol=atol)
+    np.testing.assert_allclose(k1[i], r1[j], atol=atol)

@@ -8,7 +8,7 @@ import pytest
 
 from adamatcher_jax import Matcher, bundled, cli, match_images
 
-from .conftest import DATA, REFERENCE, REPO, load_pair, require
+from .conftest import DATA, REFERENCE, REPO, assert_same_matches, load_pair, require
 
 ASSETS = REPO / "adamatcher_jax" / "assets"
 
@@ -157,8 +157,7 @@ def test_match_pairs_in_batches_equals_single_pairs(tmp_path):
         ref = m.match(x, y, resize=128)
         with np.load(out / f"{x.stem}_{y.stem}.npz") as z:
             assert len(z["keypoints0"]) == len(ref)
-            np.testing.assert_allclose(z["keypoints0"], ref.keypoints0, atol=1e-3)
-            np.testing.assert_allclose(z["keypoints1"], ref.keypoints1, atol=1e-3)
+            assert_same_matches(z["keypoints0"], z["keypoints1"], ref.keypoints0, ref.keypoints1)
 
 
 def test_matcher_array_input_errors(weights):

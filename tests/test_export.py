@@ -13,7 +13,7 @@ from adamatcher_jax import io
 from adamatcher_jax.bundled import DEFAULT_MODEL
 from adamatcher_jax.cli import main
 
-from .conftest import REPO
+from .conftest import REPO, assert_same_matches
 
 SIZE = (192, 256)
 SLOTS = 512
@@ -78,9 +78,8 @@ def test_artifact_runs_with_only_jax_and_equals_the_library(artifact, pair, libr
     with np.load(tmp_path / "out.npz") as z:
         v = z["valid"]
         assert v.sum() == len(ref) > 20
-        np.testing.assert_allclose(z["keypoints0"][v], ref.keypoints0, atol=1e-3)
-        np.testing.assert_allclose(z["keypoints1"][v], ref.keypoints1, atol=1e-3)
-        np.testing.assert_allclose(z["confidence"][v], ref.confidence, atol=1e-5)
+        assert_same_matches(z["keypoints0"][v], z["keypoints1"][v], ref.keypoints0, ref.keypoints1)
+        np.testing.assert_allclose(np.sort(z["confidence"][v]), np.sort(ref.confidence), atol=1e-5)
         assert int(z["direction"]) == ref.direction
 
 
@@ -106,7 +105,7 @@ def test_batched_export_with_weights_as_argument(library, pair, tmp_path):
     )
     v = np.asarray(out["valid"][0])
     assert v.sum() == len(ref)
-    np.testing.assert_allclose(np.asarray(out["keypoints0"][0])[v], ref.keypoints0, atol=1e-3)
+    assert_same_matches(np.asarray(out["keypoints0"][0])[v], np.asarray(out["keypoints1"][0])[v], ref.keypoints0, ref.keypoints1)
     # the swapped pair finds matches too (its own, not a copy of the first)
     assert np.asarray(out["valid"][1]).sum() > 20
 
@@ -119,8 +118,7 @@ def test_match_batch_equals_single_matches(library):
     for got, (x, y) in zip(batch, [(a, b), (b, a)]):
         ref = m.match(x, y, resize=256)
         assert len(got) == len(ref) > 20 and got.direction == ref.direction
-        np.testing.assert_allclose(got.keypoints0, ref.keypoints0, atol=1e-3)
-        np.testing.assert_allclose(got.keypoints1, ref.keypoints1, atol=1e-3)
+        assert_same_matches(got.keypoints0, got.keypoints1, ref.keypoints0, ref.keypoints1)
     with pytest.raises(ValueError, match="equal sizes"):
         m.match_batch([(a, b), (np.zeros((64, 64, 3), np.uint8), np.zeros((64, 96, 3), np.uint8))], resize=None, square=False)
     with pytest.raises(ValueError, match="at least one pair"):
