@@ -19,21 +19,17 @@ DATA = SHARED / "data"
 PAIRS = ["tiny_full_128x160", "padded_masked_320", "scannet_shift_480x640", "mixed_480x640_384x512"]
 
 
-# Heaviest modules first (durations in docs/NOTES.md): with `-n 2 --dist loadfile` (pytest's
-# options in pyproject.toml) each worker starts on a long module and the short ones fill the gaps.
-HEAVY_FIRST = [
-    "test_parallel.py",
-    "test_training.py",
-    "test_transforms.py",
-    "test_notebooks.py",
-    "test_cli.py",
-    "test_bf16.py",
-    "test_datasets.py",
-]
+# Module order for `-n 2 --dist loadfile` (pytest's options in pyproject.toml): the heavy modules
+# first, so each worker starts on a long one and the short ones fill the gaps -- except the data-
+# parallel tests, which start several training processes at once: they come last, when the other
+# worker runs out of modules, so that they do not compete with another heavy module for the cores.
+HEAVY_FIRST = ["test_training.py", "test_transforms.py", "test_notebooks.py", "test_cli.py", "test_bf16.py", "test_datasets.py"]
+LAST = ["test_parallel.py"]
 
 
 def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    rank.update({name: len(HEAVY_FIRST) + 1 + i for i, name in enumerate(LAST)})
     items.sort(key=lambda item: rank.get(item.path.name, len(HEAVY_FIRST)))  # stable: module order kept
 
 
