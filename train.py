@@ -29,14 +29,15 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from adamatcher_jax.training import distributed
     from adamatcher_jax.training.checkpoint import TrainCheckpointError
-    from adamatcher_jax.training.loop import load_config, train
+    from adamatcher_jax.training.loop import train
+    from adamatcher_jax.training.run_config import load_config
 
     try:
         cfg = load_config(args.config, args.set)
         if not args.print_config:
             distributed.initialize(args.coordinator, args.num_processes, args.process_id)
         if args.print_config:
-            print(json.dumps(cfg, indent=2, sort_keys=True))
+            print(json.dumps(cfg.to_dict(), indent=2, sort_keys=True))
             return 0
         summary = train(cfg, args.out, progress=not args.no_progress, stop_after=args.stop_after)
     except (FileNotFoundError, ImportError, KeyError, ValueError, TrainCheckpointError) as e:

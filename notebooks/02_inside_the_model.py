@@ -75,23 +75,15 @@ show(
 
 # %%
 from adamatcher_jax.matching import refinement as R
+from adamatcher_jax.nn.fine import FinePair
 
 s = inter.slots
 k = 4
 nw = R.window_size(c.scale)
 canvas = int(max(model.cfg.fine_canvas_sizes[R.canvas_index(nw, model.cfg.fine_canvas_sizes)], 5))
-_, fi = model.fine_module.intermediates(
-    inter.features.f2_0,
-    inter.features.f2_1,
-    inter.interaction.y0,
-    inter.interaction.y1,
-    s.cell0[:k],
-    s.cell1[:k],
-    p0.image.shape[1] // 8,
-    p1.image.shape[1] // 8,
-    c.direction,
-    nw,
-    canvas,
+pair = FinePair(
+    inter.features.f2_0, inter.features.f2_1, inter.interaction.y0, inter.interaction.y1, p0.image.shape[1] // 8, p1.image.shape[1] // 8
 )
+_, fi = model.fine_module.intermediates(pair, s.cell0[:k], s.cell1[:k], c.direction, nw, canvas)
 print("window side nW =", int(nw), "| offsets:", np.round(np.asarray(inter.fine.rel[:k]), 3).tolist())
 show(np.concatenate([heat(fi.heatmap[i, : int(nw), : int(nw)], 128) for i in range(k)], 1), "inside_heatmaps.png")

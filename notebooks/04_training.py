@@ -17,12 +17,13 @@ import numpy as np
 from _common import DATA, REPO, show
 
 from adamatcher_jax.training.checkpoint import Checkpointer
-from adamatcher_jax.training.loop import load_config, train
+from adamatcher_jax.training.loop import train
+from adamatcher_jax.training.run_config import load_config
 from adamatcher_jax.viz import line_plot
 
 run = Path(tempfile.mkdtemp(prefix="adamatcher_nb_"))
 cfg = load_config(REPO / "configs" / "tiny_smoke.json", [f'data.images=["{DATA / "natural"}"]', "train.steps=3"])
-print(json.dumps(cfg["train"], indent=1))
+print(json.dumps(cfg.to_dict()["train"], indent=1))
 
 # %%
 summary = train(cfg, run, progress=False, stop_after=2)  # stop after 2 steps, as if interrupted

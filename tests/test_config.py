@@ -28,14 +28,15 @@ def test_presets_are_valid_and_ordered():
 
 
 def test_every_shipped_run_config_loads_and_a_typo_is_refused(tmp_path):
-    from adamatcher_jax.training.loop import load_config
+    from adamatcher_jax.training.run_config import RunConfig, load_config
 
     root = Path(__file__).resolve().parents[1] / "configs"
     names = sorted(p.name for p in root.glob("*.json"))
     assert "photos_tiny.json" in names and "synthetic_tiny.json" in names
     for name in names:
         cfg = load_config(root / name)
-        assert set(cfg) == {"model", "optim", "data", "train"}
+        assert isinstance(cfg, RunConfig) and set(cfg.to_dict()) == {"model", "optim", "data", "train"}
+        assert RunConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg  # the saved JSON round-trips
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"train": {"stpes": 10}}))
     with pytest.raises(KeyError, match=r"bad.json: unknown config key 'train.stpes' \(known in train: .*steps"):
@@ -45,10 +46,51 @@ def test_every_shipped_run_config_loads_and_a_typo_is_refused(tmp_path):
         load_config(bad)
     # optimizer fields a file may leave out can still be set from the command line; free-form sections stay free
     cfg = load_config(None, ["optim.gamma=0.25", "model.overrides.d_model=64", "optim.lr=1", "train.data_parallel=false"])
-    assert cfg["optim"]["gamma"] == 0.25 and cfg["model"]["overrides"] == {"d_model": 64} and cfg["optim"]["lr"] == 1
+    assert cfg.optim.gamma == 0.25 and cfg.model.overrides == {"d_model": 64} and cfg.optim.lr == 1.0
+    assert cfg.train.data_parallel is False and isinstance(cfg.optim.lr, float)
     # a value of the wrong type is refused at once, naming the key and the expected type
     with pytest.raises(ValueError, match=r"'train.steps' must be of type int \(like 1000\), got 'abc'"):
         load_config(None, ["train.steps=abc"])
     bad.write_text(json.dumps({"data": {"size": "256"}}))
     with pytest.raises(ValueError, match="bad.json: config key 'data.size' must be of type int"):
         load_config(bad)
+
+
+def test_run_config_is_typed_frozen_and_checks_nested_keys():
+    import dataclasses
+
+    from adamatcher_jax.training.run_config import RunConfig, load_config
+    from adamatcher_jax.training.step import OptimConfig
+
+    cfg = load_config(None, ['data.images="/x"', "data.image_size=[128, 96]", "optim.milestones=[10, 20]"])
+    assert cfg.data.images == "/x" and cfg.data.image_size == (128, 96) and cfg.optim.milestones == (10, 20)
+    assert isinstance(cfg.optim, OptimConfig)  # the optimizer section is what make_optimizer takes
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.train.steps = 3  # type: ignore[misc]
+    assert cfg.override(["train.steps=3"]).train.steps == 3 and cfg.train.steps == 1000  # a new config
+    # keys inside free-form dicts are checked against what they configure
+    with pytest.raises(KeyError, match=r"unknown config key 'model.overrides.d_modle' \(known in model.overrides: .*d_model"):
+        load_config(None, ["model.overrides.d_modle=64"])
+    with pytest.raises(ValueError, match="'model.overrides.d_model' must be of type int"):
+        load_config(None, ['model.overrides.d_model="64"'])
+    with pytest.raises(KeyError, match="unknown config key 'data.val.scene_inf'"):
+        load_config(None, ['data.val={"scene_inf": "a.npz"}'])
+    assert load_config(None, ['data.val={"scene_info": "a.npz"}']).data.validation().scene_info == "a.npz"
+    # closed choices, "auto"-or-bool switches, positive counts
+    with pytest.raises(ValueError, match="'train.parallel' must be one of 'shard_map', 'pmap', got 'gspmd'"):
+        load_config(None, ["train.parallel=gspmd"])
+    with pytest.raises(ValueError, match="'model.preset' must be one of 'outdoor', 'small', 'tiny', got 'huge'"):
+        load_config(None, ["model.preset=huge"])
+    with pytest.raises(ValueError, match="'train.tensorboard' must be true, false or 'auto'"):
+        load_config(None, ["train.tensorboard=yes"])
+    with pytest.raises(ValueError, match="'train.batch_size' must be >= 1"):
+        load_config(None, ["train.batch_size=0"])
+    with pytest.raises(KeyError, match="unknown config section 'trian'"):
+        load_config(None, ["trian.steps=3"])
+    with pytest.raises(KeyError, match="unknown config key 'extra' \\(known in the top level"):
+        RunConfig.from_dict({"extra": {}})
+    with pytest.raises(ValueError, match="must look like section.key=value"):
+        load_config(None, ["train.steps"])
+    from adamatcher_jax.config import tiny
+
+    assert RunConfig.from_dict({}) == RunConfig() and RunConfig().model_config() == tiny()

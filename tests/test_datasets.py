@@ -17,7 +17,8 @@ import pytest
 from adamatcher_jax import geometry as G
 from adamatcher_jax.supervision import DepthView, depth_ground_truth, homography_ground_truth
 from adamatcher_jax.training.datasets import MegaDepthPairs, ScanNetPairs, read_depth, scene_list
-from adamatcher_jax.training.loop import build_data, load_config
+from adamatcher_jax.training.loop import build_data
+from adamatcher_jax.training.run_config import load_config
 
 h5py = pytest.importorskip("h5py")
 
@@ -272,17 +273,17 @@ def test_config_builds_real_sources(megadepth, scannet, tmp_path):
     assert isinstance(src, MegaDepthPairs) and src.draw.epoch_len == 100  # official: 100 pairs per scene
     with pytest.raises(KeyError, match="needs data.val"):
         build_data(cfg, validation=True)
-    cfg["data"]["val"] = {"scene_info": str(info)}
+    cfg = cfg.override([f'data.val={{"scene_info": "{info}"}}'])
     val = build_data(cfg, validation=True)
-    assert len(val) == cfg["data"]["val_pairs"] and val.draw.epoch_len == 1
+    assert len(val) == cfg.data.val_pairs and val.draw.epoch_len == 1
     sroot, idx, intr, _ = scannet
     cfg = load_config(None, ["data.kind=scannet", f"data.root={sroot}", f"data.index={idx}", f"data.intrinsics={intr}",
                              "data.image_size=[128,96]"])  # fmt: skip
     assert build_data(cfg)[0]["image0"].shape == (96, 128, 3)
-    cfg["data"]["intrinsics"] = None
+    json.dumps(cfg.to_dict())  # configs stay JSON
+    cfg = cfg.override(["data.intrinsics=null"])
     with pytest.raises(KeyError, match="needs data.intrinsics"):
         build_data(cfg)
-    json.dumps(cfg)  # configs stay JSON
 
 
 @pytest.mark.slow

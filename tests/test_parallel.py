@@ -163,13 +163,15 @@ def _params_at(run, step):
     from adamatcher_jax.convert import export_official
     from adamatcher_jax.nn.model import AdaMatcher
     from adamatcher_jax.training.checkpoint import Checkpointer
-    from adamatcher_jax.training.loop import model_config
-    from adamatcher_jax.training.step import OptimConfig, init_state, make_optimizer
+    from adamatcher_jax.training.run_config import RunConfig
+    from adamatcher_jax.training.step import init_state, make_optimizer
 
-    cfg = json.loads((run / "checkpoints" / str(step) / "config.json").read_text())  # the resolved config
-    tx = make_optimizer(OptimConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg["optim"].items()}))
-    gd, like = init_state(AdaMatcher(model_config(cfg), rngs=nnx.Rngs(0)), tx)
-    state, _, _ = Checkpointer(run / "checkpoints").restore(like, cfg, step=step)
+    saved = json.loads((run / "checkpoints" / str(step) / "config.json").read_text())  # the resolved config
+    cfg = RunConfig.from_dict(saved)
+    assert cfg.to_dict() == saved  # the saved JSON is the typed config exactly
+    tx = make_optimizer(cfg.optim)
+    gd, like = init_state(AdaMatcher(cfg.model_config(), rngs=nnx.Rngs(0)), tx)
+    state, _, _ = Checkpointer(run / "checkpoints").restore(like, saved, step=step)
     model = nnx.merge(gd, state.params, state.rest)
     return {k: v for k, v in export_official(model).items() if v.dtype.kind == "f"}
 

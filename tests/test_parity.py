@@ -11,6 +11,7 @@ import pytest
 
 from adamatcher_jax.api import functional
 from adamatcher_jax.matching import refinement as R
+from adamatcher_jax.nn.fine import FinePair
 
 from .conftest import PAIRS, load_pair, pair_inputs
 
@@ -169,7 +170,7 @@ def test_fine_stage_teacher_forced(official_model, prefix):
         nw = R.window_size(scale)
         assert int(nw) == int(np.floor(5 * np.float64(z[prefix + "out.scales"][0])))
         canvas = [c for c in m.cfg.fine_canvas_sizes if c >= int(nw)][0]
-        res, fi = m.fine_module.intermediates(f.f2_0, f.f2_1, I.y0, I.y1, c0, c1, 20, 20, direction, nw, canvas)
+        res, fi = m.fine_module.intermediates(FinePair(f.f2_0, f.f2_1, I.y0, I.y1, 20, 20), c0, c1, direction, nw, canvas)
     n = int(nw)
     nf = int(z["meta.NF_forced" if prefix else "meta.NF"])
     for key, ours in (

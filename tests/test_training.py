@@ -12,7 +12,8 @@ from flax import nnx
 from adamatcher_jax import AdaMatcher, tiny
 from adamatcher_jax.training.checkpoint import Checkpointer, TrainCheckpointError
 from adamatcher_jax.training.data import SyntheticConfig, SyntheticPairs, batches, list_images
-from adamatcher_jax.training.loop import apply_overrides, load_config, train
+from adamatcher_jax.training.loop import train
+from adamatcher_jax.training.run_config import load_config
 from adamatcher_jax.training.step import OptimConfig, init_state, make_optimizer, make_train_step
 
 from .conftest import DATA, REPO, require
@@ -39,9 +40,9 @@ def runs(tmp_path_factory):
 
 
 def _restore(cfg, run):
-    tx = make_optimizer(OptimConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg["optim"].items()}))
+    tx = make_optimizer(cfg.optim)
     _, like = init_state(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), tx)
-    return Checkpointer(run / "checkpoints").restore(like, cfg)
+    return Checkpointer(run / "checkpoints").restore(like, cfg.to_dict())
 
 
 def test_resume_is_exact(runs):
@@ -53,10 +54,10 @@ def test_resume_is_exact(runs):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert da == db
     # the next batch after the restored iterator state is identical
-    src = SyntheticPairs(list_images(cfg["data"]["images"]), SyntheticConfig(size=cfg["data"]["size"]), seed=cfg["data"]["seed"])
+    src = SyntheticPairs(list_images(cfg.data.images), SyntheticConfig(size=cfg.data.size), seed=cfg.data.seed)
     nxt = []
     for d in (da, db):
-        it = batches(src, cfg["train"]["batch_size"], num_threads=1)
+        it = batches(src, cfg.train.batch_size, num_threads=1)
         it.set_state(d)
         nxt.append(next(it))
     for k in nxt[0]:
@@ -90,7 +91,7 @@ def test_gradient_finite_nonzero_and_steps_lower_the_loss(runs):
     """The issue-3 check: on ONE synthetic pair, the total loss has finite, non-zero gradients and a
     few AdamW steps lower it."""
     cfg, _, _ = runs
-    src = SyntheticPairs(list_images(cfg["data"]["images"]), SyntheticConfig(size=256), seed=0)
+    src = SyntheticPairs(list_images(cfg.data.images), SyntheticConfig(size=256), seed=0)
     batch = next(batches(src, 1, num_threads=1))
     tx = make_optimizer(OptimConfig(lr=1e-3, warmup_steps=0))
     gd, state = init_state(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), tx)
@@ -109,7 +110,7 @@ def test_gradient_finite_nonzero_and_steps_lower_the_loss(runs):
 def test_incompatible_or_corrupt_checkpoint_is_refused(runs, tmp_path):
     cfg, _, b = runs
     with pytest.raises(TrainCheckpointError, match="different 'optim'"):
-        train(apply_overrides(cfg, ["optim.lr=0.5"]), b, progress=False)
+        train(cfg.override(["optim.lr=0.5"]), b, progress=False)
     import shutil
 
     broken = tmp_path / "broken"
@@ -134,9 +135,8 @@ def test_train_cli_config_and_errors(tmp_path):
 def test_unsupported_data_kind_is_a_clear_error(tmp_path):
     """An unknown data kind and the shipped real-data recipes without their data fail with a
     message naming the problem, not deep inside."""
-    cfg = load_config(REPO / "configs" / "megadepth_outdoor.json", ["model.preset=tiny", "data.kind=yfcc"])
-    with pytest.raises(ValueError, match="data.kind 'yfcc' is not supported"):
-        train(cfg, tmp_path, progress=False)
+    with pytest.raises(ValueError, match="'data.kind' must be one of 'synthetic', 'megadepth', 'scannet', got 'yfcc'"):
+        load_config(REPO / "configs" / "megadepth_outdoor.json", ["model.preset=tiny", "data.kind=yfcc"])
     for name, what in (("megadepth_outdoor", "MegaDepth root not found"), ("scannet_indoor", "ScanNet root not found")):
         cfg = load_config(REPO / "configs" / f"{name}.json", ["model.preset=tiny", f"data.root={tmp_path / 'nope'}"])
         with pytest.raises(FileNotFoundError, match=what):

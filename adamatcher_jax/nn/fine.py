@@ -90,12 +90,12 @@ class FineModule(nnx.Module):
         fc = self.down_proj(coarse_token)
         return win @ kernel[:d] + (fc @ kernel[d:] + self.merge_feat.bias[...])[:, None, :]
 
-    def windows(self, f2_0, f2_1, y0, y1, cell0, cell1, w0: int, w1: int, direction):
+    def windows(self, pair: FinePair, cell0, cell1, direction):
         """Merged windows of both images; returns (query, other) according to the direction."""
-        win0 = refinement.gather_windows(f2_0, cell0, w0)
-        win1 = refinement.gather_windows(f2_1, cell1, w1)
-        m0 = self.merge(win0, y0[cell0])
-        m1 = self.merge(win1, y1[cell1])
+        win0 = refinement.gather_windows(pair.f2_0, cell0, pair.w0)
+        win1 = refinement.gather_windows(pair.f2_1, cell1, pair.w1)
+        m0 = self.merge(win0, pair.y0[cell0])
+        m1 = self.merge(win1, pair.y1[cell1])
         d1 = direction == 1
         q = jnp.where(d1, m1, m0)
         o = jnp.where(d1, m0, m1)
@@ -110,15 +110,15 @@ class FineModule(nnx.Module):
         o = ca(o, q)  # sequential: uses the updated query
         return (q_self, o_self), (q, o)
 
-    def chunk(self, f2_0, f2_1, y0, y1, cell0, cell1, w0, w1, direction, nw, canvas: int):
-        _, (q, o) = self.windows(f2_0, f2_1, y0, y1, cell0, cell1, w0, w1, direction)
+    def chunk(self, pair: FinePair, cell0, cell1, direction, nw, canvas: int):
+        _, (q, o) = self.windows(pair, cell0, cell1, direction)
         _, (q, o) = self.attend(q, o)
         rel, std, *_ = refinement.heatmap_expectation(self.head, o, q[:, (refinement.WINDOW**2) // 2], nw, canvas)
         return rel, std
 
-    def intermediates(self, f2_0, f2_1, y0, y1, cell0, cell1, w0, w1, direction, nw, canvas: int):
+    def intermediates(self, pair: FinePair, cell0, cell1, direction, nw, canvas: int):
         """Everything the fine stage computes for K slots (static canvas; for inspection/tests)."""
-        (wq, wo), (q, o) = self.windows(f2_0, f2_1, y0, y1, cell0, cell1, w0, w1, direction)
+        (wq, wo), (q, o) = self.windows(pair, cell0, cell1, direction)
         (qs, os_), (qa, oa) = self.attend(q, o)
         centre = qa[:, (refinement.WINDOW**2) // 2]
         rel, std, heat, aligned, logits = refinement.heatmap_expectation(self.head, oa, centre, nw, canvas)
@@ -151,8 +151,6 @@ class FineModule(nnx.Module):
         kp = n_chunks * chunk
         c0 = jnp.pad(cell0, (0, kp - k))
         c1 = jnp.pad(cell1, (0, kp - k))
-        args = (pair.f2_0, pair.f2_1, pair.y0, pair.y1)
-        w0, w1 = pair.w0, pair.w1
 
         def branch(canvas):
             def run():
@@ -161,7 +159,7 @@ class FineModule(nnx.Module):
                     s = i * chunk
                     cc0 = jax.lax.dynamic_slice(c0, (s,), (chunk,))
                     cc1 = jax.lax.dynamic_slice(c1, (s,), (chunk,))
-                    r, d = self.chunk(*args, cc0, cc1, w0, w1, direction, nw, canvas)
+                    r, d = self.chunk(pair, cc0, cc1, direction, nw, canvas)
                     rel = jax.lax.dynamic_update_slice(rel, r, (s, 0))
                     std = jax.lax.dynamic_update_slice(std, d, (s,))
                     return i + 1, rel, std
@@ -179,7 +177,7 @@ class FineModule(nnx.Module):
             # One static pass on the largest canvas (exact for every nW, masked). The reverse pass of
             # a lax.switch over the canvases measured ~9x slower than this single branch on CPU
             # (tiny preset, 307 rows at nW = 15: 3.9 s vs 0.44 s), so training does not switch.
-            rel, std = self.chunk(*args, c0, c1, w0, w1, direction, nw, canvas_sizes[-1])
+            rel, std = self.chunk(pair, c0, c1, direction, nw, canvas_sizes[-1])
             return FineOutput(rel[:k], std[:k])
         branches = [branch(c) for c in canvas_sizes]
         idx = refinement.canvas_index(nw, canvas_sizes)

@@ -57,8 +57,9 @@ class Checkpointer:
             saved_cfg = self.manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
         except Exception as e:  # noqa: BLE001 -- orbax raises many types for broken files
             raise TrainCheckpointError(f"checkpoint {path} is unreadable (config): {type(e).__name__}: {e}") from e
+        saved_cmp = _normalized(saved_cfg)
         for k in COMPAT_KEYS:
-            if saved_cfg.get(k) != config.get(k):
+            if saved_cmp.get(k) != config.get(k):
                 raise TrainCheckpointError(
                     f"checkpoint {path} was written with a different '{k}' config:\n saved:   {saved_cfg.get(k)}\n current: {config.get(k)}"
                 )
@@ -68,3 +69,14 @@ class Checkpointer:
         except Exception as e:  # noqa: BLE001
             raise TrainCheckpointError(f"checkpoint {path} is unreadable or does not fit the model: {type(e).__name__}: {e}") from e
         return out["state"], out["data"], saved_cfg
+
+
+def _normalized(saved: dict) -> dict:
+    """A saved config with today's defaults filled in (a run written before a field existed, or
+    before the typed config, still resumes when its values are the same)."""
+    from .run_config import RunConfig
+
+    try:
+        return RunConfig.from_dict(saved).to_dict()
+    except (KeyError, ValueError, TypeError):
+        return saved

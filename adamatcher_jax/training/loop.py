@@ -9,8 +9,6 @@ state, config.json), `metrics.jsonl` (one JSON object per logged step and per va
 from __future__ import annotations
 
 import contextlib
-import copy
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -19,218 +17,72 @@ import jax
 import numpy as np
 from flax import nnx
 
-from ..config import PRESETS
 from ..convert import save_npz
 from ..nn.model import AdaMatcher
 from ..progress import Progress
 from . import distributed as dist
 from .checkpoint import Checkpointer
 from .data import SyntheticConfig, SyntheticPairs, batches, list_images
-from .step import OptimConfig, compiled_step, data_mesh, init_state, make_optimizer, pmap_batch, pmap_replicate, replicate, shard_batch
+from .run_config import DataSection, RunConfig, as_run_config
+from .step import compiled_step, data_mesh, init_state, make_optimizer, pmap_batch, pmap_replicate, replicate, shard_batch
 from .tensorboard import open_writer
 
-DEFAULTS = {
-    "model": {"preset": "tiny", "overrides": {}, "init": None},
-    "optim": {"lr": 2e-3, "warmup_steps": 100, "milestones": [], "accumulate": 1},
-    "data": {
-        "kind": "synthetic",
-        "images": ["../shared/data/natural"],
-        "size": 256,
-        "max_zoom": 4.0,
-        "max_rotation": 30.0,
-        "max_perspective": 0.3,
-        "seed": 0,
-        "num_threads": 2,
-        "val_images": None,
-        "val_pairs": 8,
-        "val_seed": 12345,
-        # megadepth / scannet (LoFTR layouts; see training/datasets.py); `size` = longest side
-        "root": None,
-        "scene_info": None,
-        "scene_list": None,
-        "depth_pad": 2000,
-        "min_overlap": None,
-        "samples_per_scene": 100,
-        "index": None,
-        "intrinsics": None,
-        "image_size": None,
-        "val": None,
-    },
-    "train": {
-        "steps": 1000,
-        "batch_size": 2,
-        "log_every": 10,
-        "ckpt_every": 100,
-        "keep": 3,
-        "val_every": 200,
-        "seed": 0,
-        "precision": "highest",
-        "remat": False,
-        "padding": "exclude",
-        "data_parallel": "auto",  # split each batch over all devices when there are several
-        "parallel": "shard_map",  # how: "shard_map" (each device its own pairs, also across processes) or "pmap"
-        "tensorboard": "auto",  # event files in RUN/tensorboard when the package is installed
-    },
-}
 
-
-def _known(section: str, d: dict) -> set | None:
-    """Keys allowed in a config section (None: free-form, e.g. model.overrides, data.val)."""
-    if section == "optim":
-        return set(d) | {f.name for f in dataclasses.fields(OptimConfig)}
-    return set(d) if section in ("", "model", "data", "train") else None
-
-
-ANY_TYPE = {"train.data_parallel", "train.tensorboard", "data.images"}  # "auto" or a bool; a folder or a list
-
-
-def _check_type(name: str, old, new):
-    """A value must have its default's type (an int where a float is expected is fine; keys whose
-    default is None, and those in ANY_TYPE, take anything)."""
-    if old is None or name in ANY_TYPE:
-        return
-    ok = {
-        bool: lambda v: isinstance(v, bool),
-        int: lambda v: isinstance(v, int) and not isinstance(v, bool),
-        float: lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
-        str: lambda v: isinstance(v, str),
-        list: lambda v: isinstance(v, list),
-        dict: lambda v: isinstance(v, dict),
-    }.get(type(old))
-    if ok is not None and not ok(new):
-        raise ValueError(f"config key {name!r} must be of type {type(old).__name__} (like {old!r}), got {new!r}")
-
-
-def merge(base: dict, over: dict, where: str = "") -> dict:
-    """`over` (a config file's JSON) on top of `base`; keys starting with `_` are comments. An
-    unknown key is an error naming it and the known ones (a typo must not be silently ignored)."""
-    out = copy.deepcopy(base)
-    known = _known(where, out)
-    for k, v in over.items():
-        if k.startswith("_"):
-            continue
-        name = f"{where}.{k}" if where else k
-        if known is not None and k not in known:
-            raise KeyError(f"unknown config key {name!r} (known in {where or 'the top level'}: {', '.join(sorted(known))})")
-        if isinstance(v, dict) and isinstance(out.get(k), dict) and k != "overrides":
-            out[k] = merge(out[k], v, name)
-        else:
-            if known is not None and k in out:
-                _check_type(name, out[k], v)
-            out[k] = v
-    return out
-
-
-def apply_overrides(cfg: dict, items) -> dict:
-    """`section.key=value` strings (value parsed as JSON when possible) -> new config."""
-    cfg = copy.deepcopy(cfg)
-    for item in items or []:
-        if "=" not in item:
-            raise ValueError(f"override {item!r} must look like section.key=value")
-        path, raw = item.split("=", 1)
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        keys = path.split(".")
-        d = cfg
-        for k in keys[:-1]:
-            if k not in d or not isinstance(d[k], dict):
-                raise KeyError(f"unknown config section {'.'.join(keys[:-1])!r} in override {item!r}")
-            d = d[k]
-        known = _known(".".join(keys[:-1]), d)
-        if known is not None and keys[-1] not in known:
-            raise KeyError(f"unknown config key {path!r} (known: {', '.join(sorted(known))})")
-        if known is not None and keys[-1] in d:
-            _check_type(path, d[keys[-1]], value)
-        d[keys[-1]] = value
-    return cfg
-
-
-def load_config(path=None, overrides=None) -> dict:
-    cfg = DEFAULTS
-    if path is not None:
-        p = Path(path)
-        if not p.exists():
-            raise FileNotFoundError(f"config file not found: {p}")
-        try:
-            raw = json.loads(p.read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"config {p} is not valid JSON: {e}") from e
-        try:
-            cfg = merge(DEFAULTS, raw)
-        except (KeyError, ValueError) as e:
-            raise type(e)(f"{p}: {e.args[0]}") from None
-    return apply_overrides(cfg, overrides)
-
-
-def model_config(cfg: dict):
-    m = cfg["model"]
-    if m["preset"] not in PRESETS:
-        raise KeyError(f"unknown model preset {m['preset']!r} (known: {', '.join(PRESETS)})")
-    return PRESETS[m["preset"]](**{k: tuple(v) if isinstance(v, list) else v for k, v in m["overrides"].items()})
-
-
-DATA_KINDS = ("synthetic", "megadepth", "scannet")
-
-
-def _real_data(d: dict, validation: bool):
+def _real_data(d: DataSection, validation: bool):
     """MegaDepth / ScanNet source of the config (`data.val` overrides keys for validation)."""
     from .datasets import MegaDepthPairs, ScanNetPairs, scene_list
 
     if validation:
-        if not d.get("val"):
-            raise KeyError(f"data.kind {d['kind']!r} validation needs data.val (e.g. {{'scene_info': ...}}) or train.val_every=0")
-        d = {**d, **d["val"]}
-    root = d.get("root")
+        if not d.val:
+            raise KeyError(f"data.kind {d.kind!r} validation needs data.val (e.g. {{'scene_info': ...}}) or train.val_every=0")
+        d = d.validation()
+    root = d.root
     if not root:
-        raise KeyError(f"data.kind {d['kind']!r} needs data.root (the dataset folder)")
-    seed = d["val_seed"] if validation else d["seed"]
-    length = d["val_pairs"] if validation else 10**9
-    per = None if validation else d["samples_per_scene"]
-    if d["kind"] == "megadepth":
-        if not d.get("scene_info"):
+        raise KeyError(f"data.kind {d.kind!r} needs data.root (the dataset folder)")
+    seed = d.val_seed if validation else d.seed
+    length = d.val_pairs if validation else 10**9
+    per = None if validation else d.samples_per_scene
+    if d.kind == "megadepth":
+        if not d.scene_info:
             raise KeyError("data.kind 'megadepth' needs data.scene_info (a scene-info .npz, a folder of them, or a list)")
         if not Path(root).exists():  # before the scene list, whose paths are usually next to it
             raise FileNotFoundError(f"MegaDepth root not found: {root}")
-        files = scene_list(d["scene_list"], d["scene_info"]) if d.get("scene_list") else d["scene_info"]
+        files = scene_list(d.scene_list, d.scene_info) if d.scene_list else d.scene_info
+        files = list(files) if isinstance(files, tuple) else files
         return MegaDepthPairs(
             root,
             files,
-            resize=d["size"],
-            depth_pad=d["depth_pad"],
-            min_overlap=0.0 if d["min_overlap"] is None else d["min_overlap"],
+            resize=d.size,
+            depth_pad=d.depth_pad,
+            min_overlap=0.0 if d.min_overlap is None else d.min_overlap,
             samples_per_scene=per,
             seed=seed,
             length=length,
         )
     for k in ("index", "intrinsics"):
-        if not d.get(k):
+        if not getattr(d, k):
             raise KeyError(f"data.kind 'scannet' needs data.{k}")
-    size = d.get("image_size") or [640, 480]
     return ScanNetPairs(
         root,
-        d["index"],
-        d["intrinsics"],
-        size=tuple(size),
-        min_overlap=0.4 if d["min_overlap"] is None else d["min_overlap"],
+        d.index,
+        d.intrinsics,
+        size=d.image_size or (640, 480),
+        min_overlap=0.4 if d.min_overlap is None else d.min_overlap,
         samples_per_scene=per,
         seed=seed,
         length=length,
     )
 
 
-def build_data(cfg: dict, *, validation: bool = False):
-    d = cfg["data"]
-    if d["kind"] not in DATA_KINDS:
-        raise ValueError(f"data.kind {d['kind']!r} is not supported by this trainer (supported: {', '.join(map(repr, DATA_KINDS))})")
-    if d["kind"] != "synthetic":
+def build_data(cfg: RunConfig, *, validation: bool = False):
+    d = as_run_config(cfg).data
+    if d.kind != "synthetic":
         return _real_data(d, validation)
-    syn = SyntheticConfig(size=d["size"], max_zoom=d["max_zoom"], max_rotation=d["max_rotation"], max_perspective=d["max_perspective"])
+    syn = SyntheticConfig(size=d.size, max_zoom=d.max_zoom, max_rotation=d.max_rotation, max_perspective=d.max_perspective)
     if validation:
-        folders = d["val_images"] or d["images"]
-        return SyntheticPairs(list_images(folders), syn, seed=d["val_seed"], length=d["val_pairs"])
-    return SyntheticPairs(list_images(d["images"]), syn, seed=d["seed"])
+        folders = d.val_images or d.images
+        return SyntheticPairs(list_images(folders), syn, seed=d.val_seed, length=d.val_pairs)
+    return SyntheticPairs(list_images(d.images), syn, seed=d.seed)
 
 
 def validate(graphdef, state, pairs, max_matches: int = 512) -> dict:
@@ -275,58 +127,57 @@ def validate(graphdef, state, pairs, max_matches: int = 512) -> dict:
     }
 
 
-def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: int | None = None) -> dict:
-    """Run (or resume) training; returns a summary dict. `stop_after`: leave after this many steps
-    in this call (to train across sittings)."""
+def train(cfg: RunConfig, out_dir, *, log=print, progress: bool = True, stop_after: int | None = None) -> dict:
+    """Run (or resume) training; returns a summary dict. `cfg`: a RunConfig (or its dict).
+    `stop_after`: leave after this many steps in this call (to train across sittings)."""
+    cfg = as_run_config(cfg)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    t = cfg["train"]
-    mcfg = model_config(cfg)
-    model = AdaMatcher(mcfg, rngs=nnx.Rngs(t["seed"]))
-    if cfg["model"].get("init"):
+    t = cfg.train
+    model = AdaMatcher(cfg.model_config(), rngs=nnx.Rngs(t.seed))
+    if cfg.model.init:
         from ..convert import CONFIG_KEY, load_official_into, read_state_dict
 
-        sd = read_state_dict(cfg["model"]["init"])
+        sd = read_state_dict(cfg.model.init)
         sd.pop(CONFIG_KEY, None)  # a model.npz of ours carries its config; the run's model config rules
-        load_official_into(model, sd, source=cfg["model"]["init"])
-    ocfg = OptimConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg["optim"].items()})
-    tx = make_optimizer(ocfg)
+        load_official_into(model, sd, source=cfg.model.init)
+    tx = make_optimizer(cfg.optim)
     graphdef, state = init_state(model, tx)
-    ck = Checkpointer(out / "checkpoints", keep=t["keep"])
+    ck = Checkpointer(out / "checkpoints", keep=t.keep)
     data_state = None
     main = dist.is_main()
     if not main:
         log = _quiet
     if ck.latest_step() is not None:
-        state, data_state, _ = ck.restore(state, cfg)
+        state, data_state, _ = ck.restore(state, cfg.to_dict())
         # orbax gives committed arrays; a fresh state is uncommitted, and jit compiles the two to
         # different programs (a resumed run would miss the persistent compilation cache)
         state = jax.device_put(dist.to_host(state))
         log(f"resumed from {ck.directory / str(ck.latest_step())} (step {int(state.step)})")
     n_proc, n_dev = jax.process_count(), jax.device_count()
-    parallel = n_dev > 1 if t["data_parallel"] == "auto" else bool(t["data_parallel"])
+    parallel = n_dev > 1 if t.data_parallel == "auto" else bool(t.data_parallel)
     if n_proc > 1 and not parallel:
         raise ValueError("a multi-process run is data parallel: train.data_parallel must be 'auto' or true")
-    if t["batch_size"] % (n_dev if parallel else 1):
-        raise ValueError(f"train.batch_size {t['batch_size']} must be divisible by the {n_dev} devices (or set train.data_parallel=false)")
-    local_batch = t["batch_size"] // n_proc
+    if t.batch_size % (n_dev if parallel else 1):
+        raise ValueError(f"train.batch_size {t.batch_size} must be divisible by the {n_dev} devices (or set train.data_parallel=false)")
+    local_batch = t.batch_size // n_proc
     source = build_data(cfg)
     if n_proc > 1:  # this process's pairs of every global batch
         source = dist.ProcessShard(source, local_batch, jax.process_index(), n_proc)
-    it = batches(source, local_batch, num_threads=cfg["data"]["num_threads"])
+    it = batches(source, local_batch, num_threads=cfg.data.num_threads)
     if data_state is not None:
         it.set_state(data_state)
-    val_pairs = build_data(cfg, validation=True) if t["val_every"] else None
-    mode = t["parallel"] if parallel else None
+    val_pairs = build_data(cfg, validation=True) if t.val_every else None
+    mode = t.parallel if parallel else None
     mesh = data_mesh() if parallel else None
     step_fn = compiled_step(
         graphdef,
         tx,
         mesh,
         mode=mode or "shard_map",
-        precision=t["precision"],
-        padding=t["padding"],
-        remat=t["remat"],
+        precision=t.precision,
+        padding=t.padding,
+        remat=t.remat,
     )
     if mode == "pmap":
         if n_proc > 1:
@@ -345,12 +196,12 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
     def host_state():
         return dist.to_host(jax.tree.map(lambda x: x[0], state) if mode == "pmap" else state)
 
-    key = jax.random.key(t["seed"])
+    key = jax.random.key(t.seed)
     start = int(dist.to_host(state.step).reshape(-1)[0])
-    end = t["steps"] if stop_after is None else min(t["steps"], start + stop_after)
-    bar = Progress(t["steps"], start, unit="steps") if progress and main else None
+    end = t.steps if stop_after is None else min(t.steps, start + stop_after)
+    bar = Progress(t.steps, start, unit="steps") if progress and main else None
     metrics_path = out / "metrics.jsonl"
-    tb = open_writer(t["tensorboard"], out / "tensorboard", log=log) if main else None
+    tb = open_writer(t.tensorboard, out / "tensorboard", log=log) if main else None
     last = {}
     t_last = time.time()
     with open(metrics_path, "a") if main else contextlib.nullcontext() as mf:
@@ -358,12 +209,12 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
             batch = device_batch(next(it))
             state, m = step_fn(state, batch, key)
             step = s + 1
-            if step % t["log_every"] == 0 or step == end:
+            if step % t.log_every == 0 or step == end:
                 m = {k: float(np.asarray(v).reshape(-1)[0]) for k, v in dist.to_host(m).items()}
                 dt = time.time() - t_last
-                n = t["log_every"] if step % t["log_every"] == 0 else step - start
+                n = t.log_every if step % t.log_every == 0 else step - start
                 t_last = time.time()
-                rec = {"step": step, **m, "steps_per_s": n / dt, "pairs_per_s": n * t["batch_size"] / dt, "time": time.time()}
+                rec = {"step": step, **m, "steps_per_s": n / dt, "pairs_per_s": n * t.batch_size / dt, "time": time.time()}
                 if main:
                     mf.write(json.dumps(rec) + "\n")
                     mf.flush()
@@ -375,9 +226,9 @@ def train(cfg: dict, out_dir, *, log=print, progress: bool = True, stop_after: i
                     bar.update(step, f"loss {m['loss']:.4f} {rec['pairs_per_s']:.2f} pairs/s")
                 if not np.isfinite(m["loss"]):
                     raise FloatingPointError(f"loss became {m['loss']} at step {step}; last checkpoint: {ck.latest_step()}")
-            if step % t["ckpt_every"] == 0 or step == end:
-                ck.save(step, host_state(), it.get_state(), cfg)  # every process takes part; arrays are written once
-            if val_pairs is not None and main and (step % t["val_every"] == 0 or step == t["steps"]):
+            if step % t.ckpt_every == 0 or step == end:
+                ck.save(step, host_state(), it.get_state(), cfg.to_dict())  # every process takes part; arrays are written once
+            if val_pairs is not None and main and (step % t.val_every == 0 or step == t.steps):
                 v = validate(graphdef, host_state(), val_pairs)
                 mf.write(json.dumps({"step": step, "val": v, "time": time.time()}) + "\n")
                 mf.flush()
