@@ -36,9 +36,13 @@ class AdaMatcherConfig:
     max_scale: float = 5.0  # clamp of the estimated scale between the images
     # "adaptive" (AdaMatcher) or "one_to_one": LoFTR-style mutual nearest neighbours of the dual
     # softmax P1 * P0^T above `one_to_one_threshold` (ablation of adaptive assignment; image-0 cells
-    # query, image-1 points are refined, the estimated scale still aligns the windows)
+    # query, image-1 points are refined). Training follows the choice: many-to-one targets and loss,
+    # or LoFTR's mutual-nearest-cell targets with the focal loss on the dual softmax.
     assignment: str = "adaptive"
     one_to_one_threshold: float = 0.2
+    # refine in a window scaled by the estimated scale (AdaMatcher's scale-aligned refinement); False:
+    # the fixed 5x5 window of LoFTR (the one-to-one ablation)
+    scale_alignment: bool = True
     # --- fine refinement (spec section 9) ---
     d_fine: int = 128  # 1/2-resolution feature width (= block_dims[0])
     fine_groups: int = 32  # GroupNorm groups of the heatmap head

@@ -1,4 +1,5 @@
-"""The official AdaMatcher loss (spec section 13; `AdaMatcherLoss`), static-shape and differentiable.
+"""The official AdaMatcher loss (spec section 13; `AdaMatcherLoss`), static-shape and differentiable,
+and the one-to-one (LoFTR) objective of the assignment ablation (`one_to_one_loss`).
 
 Every term is computed for one pair; `adamatcher_loss` returns the total and a dict of every term.
 Batch it with `jax.vmap` (or the training step, which averages per-pair totals as the official
@@ -12,7 +13,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .supervision import GroundTruth
+from .supervision import GroundTruth, one_to_one_targets
 
 ALPHA = 0.25
 GAMMA = 2.0
@@ -22,16 +23,17 @@ FINE_WEIGHT = 1.0
 WINDOW_RADIUS = 2  # 5 // 2
 
 
-def focal(x, pos, neg, weight=None, alpha: float = ALPHA, gamma: float = GAMMA):
+def focal(x, pos, neg, weight=None, alpha: float = ALPHA, gamma: float = GAMMA, neg_alpha: float | None = None):
     """Focal loss with separate means over positives and negatives (official `mask_focal_loss`).
 
     x: probabilities (clamped to [1e-6, 1 - 1e-6]); pos / neg: bool masks of the same shape;
     weight: optional multiplier of the per-element losses (weight-0 elements still count in the
-    means). If one set is empty only the other mean is used.
+    means). If one set is empty only the other mean is used. neg_alpha: factor of the negative
+    term (default 1 - alpha, as AdaMatcher; LoFTR uses alpha for both).
     """
     x = jnp.clip(x, 1e-6, 1.0 - 1e-6)
     lp = -alpha * (1.0 - x) ** gamma * jnp.log(x)
-    ln = -(1.0 - alpha) * x**gamma * jnp.log(1.0 - x)
+    ln = -(1.0 - alpha if neg_alpha is None else neg_alpha) * x**gamma * jnp.log(1.0 - x)
     if weight is not None:
         lp = lp * weight
         ln = ln * weight
@@ -166,6 +168,57 @@ def adamatcher_loss(pred: LossInputs, gt: GroundTruth, mask0_d8=None, mask1_d8=N
         "fine_rows": jnp.sum(rows.valid),
         "fine_kept": n_keep,
         "fine_correct": n_corr,
+        "total": total,
+    }
+    return total, terms
+
+
+# --- the one-to-one ablation (LoFTR's coarse objective; paper Tab. 2 baseline) ---
+
+
+def dual_softmax_loss(p0, p1, gt: GroundTruth, mask0_d8, mask1_d8):
+    """LoFTR's coarse loss: focal loss (alpha 0.25 on positives and negatives, gamma 2) on the
+    dual-softmax confidence P1 * P0^T [L0, L1] against the mutual-nearest-cell ground truth, with
+    the products of the cell masks as weights. Returns (loss, number of positives)."""
+    valid, target = one_to_one_targets(gt.coarse)
+    conf = p1 * p0.T
+    m0 = jnp.asarray(mask0_d8, jnp.float32).reshape(-1)
+    m1 = jnp.asarray(mask1_d8, jnp.float32).reshape(-1)
+    pos = (jnp.arange(conf.shape[1])[None, :] == target[:, None]) & valid[:, None]
+    return focal(conf, pos, ~pos, m0[:, None] * m1[None, :], neg_alpha=ALPHA), jnp.sum(valid)
+
+
+def one_to_one_loss(pred: LossInputs, gt: GroundTruth, mask0_d8=None, mask1_d8=None, scale0=None, scale1=None):
+    """Total loss of the one-to-one ablation for one pair: the co-visibility terms of AdaMatcher
+    (the interaction module is shared), LoFTR's dual-softmax focal loss, and the refinement loss of
+    the rows (direction 0, fixed window). Same arguments and term names as `adamatcher_loss`
+    (`matching` is the dual-softmax term, `matching_direction` is 0)."""
+    cas0, cas1, p0, p1, rows, _ = pred
+    h0, w0 = cas0.shape
+    h1, w1 = cas1.shape
+    m0 = jnp.ones((h0, w0), bool) if mask0_d8 is None else jnp.asarray(mask0_d8, bool)
+    m1 = jnp.ones((h1, w1), bool) if mask1_d8 is None else jnp.asarray(mask1_d8, bool)
+    sc0 = jnp.ones((2,), jnp.float32) if scale0 is None else jnp.asarray(scale0, jnp.float32)
+    sc1 = jnp.ones((2,), jnp.float32) if scale1 is None else jnp.asarray(scale1, jnp.float32)
+    l_cas0 = covisibility_loss(cas0, gt.covis0, m0)
+    l_cas1 = covisibility_loss(cas1, gt.covis1, m1)
+    l_cas = l_cas0 + l_cas1
+    l_m, n_pos = dual_softmax_loss(p0, p1, gt, m0, m1)
+    l_ref, n_keep, n_corr = refinement_loss(rows, gt, w0, w1, sc0, sc1)
+    total = CAS_WEIGHT * l_cas + MATCH_WEIGHT * l_m + FINE_WEIGHT * l_ref
+    terms = {
+        "cas0": l_cas0,
+        "cas1": l_cas1,
+        "cas": l_cas,
+        "matching": l_m,
+        "matching_direction": jnp.int32(0),
+        "refine": l_ref,
+        "refine_dir0": l_ref,
+        "refine_dir1": jnp.float32(0.0) * l_ref,
+        "fine_rows": jnp.sum(rows.valid),
+        "fine_kept": n_keep,
+        "fine_correct": n_corr,
+        "one_to_one_positives": n_pos,
         "total": total,
     }
     return total, terms

@@ -102,6 +102,19 @@ def conf_matrix0(level: LevelMatches, l1: int):
     return ((jnp.arange(l1)[:, None] == level.target0[None, :]) & level.valid0[None, :]).astype(jnp.float32)
 
 
+def one_to_one_targets(level: LevelMatches):
+    """LoFTR's one-to-one coarse ground truth from the same geometry: (i, j) is a positive iff
+    image-0 cell i lands in cell j and cell j lands back in cell i (mutual nearest cells).
+
+    Returns (valid [L0] bool, target [L0] int32): image-0 cell i -> image-1 cell target[i]. No two
+    valid rows share a target (a target cell points back to one cell only).
+    """
+    l1 = level.valid1.shape[0]
+    j = jnp.clip(level.target0, 0, l1 - 1)
+    mutual = level.valid0 & level.valid1[j] & (level.target1[j] == jnp.arange(level.valid0.shape[0]))
+    return mutual, jnp.where(mutual, j, 0).astype(jnp.int32)
+
+
 def _level_targets(warp, step_other, wh_other_level, w_other: int):
     """Target cell of every warp and the level co-visibility test (border cells of the target excluded)."""
     q = jnp.round(warp / step_other)

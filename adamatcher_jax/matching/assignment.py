@@ -371,3 +371,18 @@ def training_rows(st: CoarseStage, gt_coarse, mask0_d8, mask1_d8, key, n_rows: i
     n_train = jnp.minimum(candidate_rows(mask0_d8, mask1_d8), n_rows)
     query, partner, valid, _ = sample_rows(key, props, gt_valid, gt_target, n_train, n_rows)
     return TrainingRows(st.direction, query, partner, valid, jnp.sum(props.valid))
+
+
+def one_to_one_training_rows(
+    scores: CoarseScores, gt_valid, gt_target, mask0_d8, mask1_d8, key, n_rows: int, threshold: float
+) -> TrainingRows:
+    """The training rows of the one-to-one ablation (LoFTR): the mutual nearest neighbours of the
+    dual softmax above `threshold` (image-0 cells query, direction 0), then ground-truth pads drawn
+    from the mutual-nearest-cell targets (`supervision.one_to_one_targets`: gt_valid / gt_target
+    [L0]) with the same sampling as AdaMatcher (`sample_rows`)."""
+    m0, m1 = mask0_d8.reshape(-1), mask1_d8.reshape(-1)
+    p = mutual_nearest_proposals(scores, m0, m1, threshold, m0.shape[0])
+    props = TrainProposals(p.cell1, p.score, p.valid)
+    n_train = jnp.minimum(candidate_rows(mask0_d8, mask1_d8), n_rows)
+    query, partner, valid, _ = sample_rows(key, props, gt_valid, gt_target, n_train, n_rows)
+    return TrainingRows(jnp.int32(0), query, partner, valid, jnp.sum(props.valid))

@@ -111,3 +111,14 @@ def heatmap_expectation(head, other, query_centre, nw, canvas: int):
 def canvas_index(nw, sizes) -> jax.Array:
     """Index of the smallest canvas in `sizes` that holds nw samples."""
     return jnp.sum(jnp.asarray(sizes, jnp.int32) < nw).astype(jnp.int32)
+
+
+def refine_scale(scale, cfg):
+    """The scale the refinement window follows: the estimated one, or 1 (fixed 5x5 window)
+    without scale alignment."""
+    return scale if cfg.scale_alignment else jnp.ones_like(scale)
+
+
+def refine_canvases(cfg) -> tuple[int, ...]:
+    """Canvas sizes the refinement may need: all of them, or the 5x5 one without scale alignment."""
+    return tuple(cfg.fine_canvas_sizes) if cfg.scale_alignment else tuple(cfg.fine_canvas_sizes[:1])

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from ..config import DF, AdaMatcherConfig
-from ..matching import assignment
+from ..matching import assignment, refinement
 from ..matching.position import sine_position_table
 from ..types import Features, Intermediates, Matches
 from .backbone import ResNetFPN
@@ -124,16 +124,17 @@ class AdaMatcher(nnx.Module):
             slots.cell0,
             slots.cell1,
             coarse.direction,
-            coarse.scale,
+            refinement.refine_scale(coarse.scale, cfg),
             jnp.minimum(num, slots.valid.shape[0]),
-            canvas_sizes=cfg.fine_canvas_sizes,
+            canvas_sizes=refinement.refine_canvases(cfg),
             chunk=cfg.fine_chunk,
             differentiable=differentiable,
             batch_axis=batch_axis,
         )
-        matches = assemble_matches(slots, fine, coarse, inter, num, w0, w1, scale0, scale1, cfg.max_matches)
+        stages = Intermediates(feats, inter, coarse, slots, fine)
+        matches = assemble_matches(stages, num, (w0, w1), (scale0, scale1), cfg.max_matches)
         if return_intermediates:
-            return matches, Intermediates(feats, inter, coarse, slots, fine)
+            return matches, stages
         return matches
 
 
@@ -141,9 +142,15 @@ def cell_xy(cells, w: int):
     return jnp.stack([cells % w, cells // w], axis=-1).astype(jnp.float32)
 
 
-def assemble_matches(slots, fine, coarse, inter, num, w0: int, w1: int, scale0, scale1, max_matches: int):
+def assemble_matches(stages: Intermediates, num, widths: tuple[int, int], scales, max_matches: int) -> Matches:
     """Final keypoints (spec section 10): the query keeps 8 * cell, the refined side gets
-    (4 * cell + 2 * rel) * 2, both times scale0/1; padded to `max_matches` slots."""
+    (4 * cell + 2 * rel) * 2, both times scale0/1; padded to `max_matches` slots.
+
+    stages: the pair's stage results (slots, fine, coarse, interaction); num: number of proposals;
+    widths: the 1/8 grid widths (w0, w1); scales: (scale0, scale1), each [2] (x, y).
+    """
+    slots, fine, coarse, inter = stages.slots, stages.fine, stages.coarse, stages.interaction
+    (w0, w1), (scale0, scale1) = widths, scales
     d1 = coarse.direction == 1
     p0 = cell_xy(slots.cell0, w0)
     p1 = cell_xy(slots.cell1, w1)

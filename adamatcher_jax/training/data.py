@@ -22,7 +22,8 @@ IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".pgm", ".webp"}
 @dataclass(frozen=True)
 class SyntheticConfig:
     size: int = 256  # output side (multiple of 32)
-    max_zoom: float = 4.0  # scale change between the two views: log-uniform in [1, max_zoom]
+    max_zoom: float = 4.0  # scale change between the two views: log-uniform in [min_zoom, max_zoom]
+    min_zoom: float = 1.0
     max_rotation: float = 30.0  # degrees, per view
     max_perspective: float = 0.3  # corner displacement of the view quad, fraction of its half side
     max_shift: float = 0.25  # centre offset between the views, fraction of the smaller view
@@ -84,7 +85,7 @@ def make_pair(photo: np.ndarray, rng: np.random.Generator, cfg: SyntheticConfig)
     S = cfg.size
     h, w = photo.shape[:2]
     base = rng.uniform(0.45, 0.8) * min(h, w)
-    zoom = math.exp(rng.uniform(0, math.log(cfg.max_zoom)))
+    zoom = math.exp(rng.uniform(math.log(cfg.min_zoom), math.log(cfg.max_zoom)))
     sides = [base, base / zoom] if rng.random() < 0.5 else [base / zoom, base]
     small = min(sides)
     c0 = (

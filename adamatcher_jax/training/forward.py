@@ -13,6 +13,11 @@ Differences from inference (as the official training path):
 * a fixed number of fine rows: the predictions (randomly sub-sampled with replacement when too
   many) followed by ground-truth pads (at least 200), drawn with `jax.random`.
 
+`model.cfg.assignment == "one_to_one"` trains the LoFTR ablation instead (same backbone,
+interaction module and co-visibility terms): mutual-nearest-cell targets, the dual-softmax focal
+loss, rows from the mutual nearest neighbours padded with ground truth, direction 0, and (with
+`scale_alignment=False`) the fixed 5x5 refinement window.
+
 The per-pair work after the backbone is unrolled over the pairs of the (per-device) batch: one
 pair per device is the official setting, and the reverse pass of `lax.map` is slow on CPU.
 """
@@ -25,10 +30,10 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from ..losses import FineRows, LossInputs, adamatcher_loss
-from ..matching import assignment
+from ..losses import FineRows, LossInputs, adamatcher_loss, one_to_one_loss
+from ..matching import assignment, refinement
 from ..nn.fine import FinePair
-from ..supervision import DepthView, GroundTruth, depth_ground_truth, homography_ground_truth
+from ..supervision import DepthView, GroundTruth, depth_ground_truth, homography_ground_truth, one_to_one_targets
 
 
 class PairOutputs(NamedTuple):
@@ -55,7 +60,12 @@ def pair_forward(model, f8_0, f2_0, f8_1, f2_1, mask0, mask1, gt: GroundTruth, k
     st = assignment.coarse_stage(
         inter.y0, inter.y1, inter.cas0, inter.cas1, m0_d8, m1_d8, m0_l0, m1_l0, cfg, extra_patches=(gt.patches0, gt.patches1)
     )
-    r = assignment.training_rows(st, gt.coarse, m0_d8, m1_d8, k_rows, n_rows, cfg)
+    if cfg.assignment == "one_to_one":
+        gt_valid, gt_target = one_to_one_targets(gt.coarse)
+        r = assignment.one_to_one_training_rows(st.scores, gt_valid, gt_target, m0_d8, m1_d8, k_rows, n_rows, cfg.one_to_one_threshold)
+        st = st._replace(direction=r.direction)
+    else:
+        r = assignment.training_rows(st, gt.coarse, m0_d8, m1_d8, k_rows, n_rows, cfg)
     d1 = st.direction == 1
     cell0 = jnp.where(d1, r.partner, r.query)
     cell1 = jnp.where(d1, r.query, r.partner)
@@ -64,9 +74,9 @@ def pair_forward(model, f8_0, f2_0, f8_1, f2_1, mask0, mask1, gt: GroundTruth, k
         jnp.minimum(cell0, l0 - 1),
         jnp.minimum(cell1, l1 - 1),
         st.direction,
-        st.scale,
+        refinement.refine_scale(st.scale, cfg),
         jnp.sum(r.valid),
-        canvas_sizes=cfg.fine_canvas_sizes,
+        canvas_sizes=refinement.refine_canvases(cfg),
         chunk=cfg.fine_chunk,
         differentiable=True,
     )
@@ -162,11 +172,12 @@ def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: b
         f8_0, f2_0 = backbone(model.backbone, im0)
         f8_1, f2_1 = backbone(model.backbone, im1)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(pair_offset + jnp.arange(B))
+    loss_fn = one_to_one_loss if model.cfg.assignment == "one_to_one" else adamatcher_loss
 
     def one(xs):
         a, b_, c_, d, m0, m1, s0, s1, gt, k = xs
         out = pair_forward(model, a, b_, c_, d, m0, m1, gt, k, n_rows)
-        total, terms = adamatcher_loss(out.loss, gt, m0[::8, ::8], m1[::8, ::8], s0, s1)
+        total, terms = loss_fn(out.loss, gt, m0[::8, ::8], m1[::8, ::8], s0, s1)
         diag = {"direction": out.direction, "scale": out.scale, "overlap": out.overlap, "num_proposals": out.num_proposals}
         return total, terms, diag
 

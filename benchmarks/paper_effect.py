@@ -1,0 +1,219 @@
+"""Adaptive vs one-to-one assignment by scale ratio (issue 14; paper Tab. 2 at small scale).
+
+    python benchmarks/paper_effect.py --model adaptive=runs/pe_adaptive --model one_to_one=runs/pe_one_to_one \
+        [--per-bin 16] [--seed 7] [--photos ../shared/data/homography] [--real ../shared/data] [--resize 512]
+
+Each --model is NAME=WEIGHTS (a model.npz, or a train.py run directory: its model.npz, or with
+--step N its checkpoint N). Evaluates every model on
+* synthetic pairs with controlled scale ratio from held-out photos (`ScaleBinnedPairs`; the
+  default photos are the shared/data homography images, which no training config reads), bins
+  [1, 1.5), [1.5, 2.5), [2.5, 3.5), [3.5, 5];
+* the real homography pairs of shared/data, binned by the ratio of their ground truth.
+Per bin: precision@3px, correct matches per pair, homography accuracy @3/5 px (corner error of the
+RANSAC estimate) and mean reprojection error. Prints the tables, writes JSON (benchmarks/results/
+paper_effect.json) and a plot per source (docs/paper_effect_<source>.png: correct matches and
+homography accuracy vs bin, one line per model). With run directories it also plots their
+training curves (docs/paper_effect_training.png) and reports their training wall hours.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("ADAMATCHER_SHARED", REPO.parent / "shared"))
+sys.path.insert(0, str(REPO))
+
+
+def _weights(spec: str, step: int | None):
+    name, _, path = spec.partition("=")
+    if not path:
+        raise SystemExit(f"--model must be NAME=WEIGHTS, got {spec!r}")
+    p = Path(path)
+    run = p if p.is_dir() else None
+    if run is not None and step is not None:
+        return name, run, _checkpoint_weights(run, step)
+    return name, run, (p / "model.npz" if run is not None else p)
+
+
+def _checkpoint_weights(run: Path, step: int) -> Path:
+    """model.npz of checkpoint `step` of a run (written next to it once)."""
+    out = run / f"model_step{step}.npz"
+    if out.exists():
+        return out
+    from flax import nnx
+
+    from adamatcher_jax.convert import save_npz
+    from adamatcher_jax.nn.model import AdaMatcher
+    from adamatcher_jax.training.checkpoint import Checkpointer
+    from adamatcher_jax.training.run_config import RunConfig
+    from adamatcher_jax.training.step import init_state, make_optimizer
+
+    saved = json.loads((run / "checkpoints" / str(step) / "config.json").read_text())
+    cfg = RunConfig.from_dict(saved)
+    gd, like = init_state(AdaMatcher(cfg.model_config(), rngs=nnx.Rngs(0)), make_optimizer(cfg.optim))
+    state, _, _ = Checkpointer(run / "checkpoints").restore(like, saved, step=step)
+    model = nnx.merge(gd, state.params, state.rest)
+    model.eval()
+    save_npz(model, out)
+    return out
+
+
+def _synthetic(models, pairs):
+    import jax
+
+    from adamatcher_jax.api import functional
+    from adamatcher_jax.convert import load_official
+    from adamatcher_jax.evaluation.scale_pairs import pair_metrics
+
+    out = {}
+    for name, weights in models.items():
+        apply, variables = functional(load_official(weights))
+        fn = jax.jit(apply)
+        recs = []
+        for i in range(len(pairs)):
+            p = pairs[i]
+            m = jax.device_get(fn(variables, p["image0"], p["image1"]))
+            v = np.asarray(m.valid)
+            r = pair_metrics(np.asarray(m.keypoints0)[v], np.asarray(m.keypoints1)[v], p["H_0to1"], p["image0"].shape[:2])
+            recs.append({"pair": i, "bin": p["bin"], "ratio": p["ratio"], **r})
+        out[name] = recs
+    return out
+
+
+def _real(models, root: Path, resize: int):
+    import cv2
+
+    from adamatcher_jax.evaluation.readers import homography_index
+    from adamatcher_jax.evaluation.runner import AdaMatcherMatcher
+    from adamatcher_jax.evaluation.scale_pairs import homography_scale, pair_metrics, scale_bin
+
+    pairs = homography_index(root)
+    out = {}
+    for name, weights in models.items():
+        matcher = AdaMatcherMatcher(weights, resize=resize, assignment=_assignment(weights))
+        recs = []
+        for p in pairs:
+            h, w = cv2.imread(str(p.image0), cv2.IMREAD_GRAYSCALE).shape
+            ratio = homography_scale(p.H_0to1, ((w - 1) / 2, (h - 1) / 2))
+            b = scale_bin(min(ratio, 5.0))
+            k0, k1, _ = matcher(p.image0, p.image1)
+            recs.append({"pair": p.id, "bin": b, "ratio": ratio, **pair_metrics(k0, k1, p.H_0to1, (h, w))})
+        out[name] = recs
+    return out
+
+
+def _assignment(weights) -> str:
+    from adamatcher_jax.convert import CONFIG_KEY
+
+    with np.load(weights) as z:
+        if CONFIG_KEY in z:
+            return json.loads(str(z[CONFIG_KEY])).get("assignment", "adaptive")
+    return "adaptive"
+
+
+def _table(rows_by_model: dict) -> str:
+    cols = ["precision@3px", "correct_per_pair", "matches_per_pair", "homography_acc@3px", "homography_acc@5px", "mean_reprojection_error"]
+    head = "| bin | pairs | model | " + " | ".join(cols) + " |\n|" + "---|" * (len(cols) + 3) + "\n"
+    lines = []
+    names = list(rows_by_model)
+    for b in range(len(rows_by_model[names[0]])):
+        for n in names:
+            r = rows_by_model[n][b]
+            vals = " | ".join(f"{r[c]:.3f}" if c.startswith(("precision", "homography")) else f"{r[c]:.1f}" for c in cols)
+            lines.append(f"| {r['bin']} | {r['pairs']} | {n} | {vals} |")
+    return head + "\n".join(lines)
+
+
+def _plot(rows_by_model: dict, path: Path, title: str):
+    from adamatcher_jax.viz import line_plot, save_rgb
+
+    x = np.arange(len(next(iter(rows_by_model.values()))))
+    left = line_plot({n: (x, [r["correct_per_pair"] for r in rows]) for n, rows in rows_by_model.items()},
+                     xlabel="scale bin (0: [1,1.5) .. 3: [3.5,5])", ylabel="correct matches / pair", title=title)  # fmt: skip
+    right = line_plot({n: (x, [r["homography_acc@5px"] for r in rows]) for n, rows in rows_by_model.items()},
+                      xlabel="scale bin", ylabel="homography acc@5px", title=title, ylim=(0, 1))  # fmt: skip
+    save_rgb(path, np.concatenate([left, right], 1))
+
+
+def _training(runs: dict, path: Path) -> dict:
+    """Loss and validation curves of the runs; returns their training wall hours."""
+    from adamatcher_jax.viz import line_plot, save_rgb
+
+    loss, val, hours = {}, {}, {}
+    for name, run in runs.items():
+        recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+        tr = [r for r in recs if "loss" in r]
+        vr = [r for r in recs if "val" in r]
+        if tr:
+            s = np.array([r["step"] for r in tr])
+            y = np.array([r["loss"] for r in tr])
+            k = min(20, len(y))
+            loss[name] = (s[k - 1 :], np.convolve(y, np.ones(k) / k, mode="valid"))
+            hours[name] = float(sum(10 / r["steps_per_s"] for r in tr if r.get("steps_per_s")) / 3600)
+        if vr:
+            val[name] = ([r["step"] for r in vr], [r["val"].get("precision@3px", np.nan) for r in vr])
+    if loss:
+        left = line_plot(loss, xlabel="step", ylabel="training loss (mean of 20 logs)", title="training")
+        right = line_plot(val, xlabel="step", ylabel="val precision@3px", title="validation", ylim=(0, 1)) if val else left * 0 + 255
+        save_rgb(path, np.concatenate([left, right], 1))
+    return hours
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", action="append", required=True, metavar="NAME=WEIGHTS")
+    ap.add_argument("--step", type=int, default=None, help="use this checkpoint of run directories")
+    ap.add_argument("--photos", default=str(SHARED / "data" / "homography"), help="held-out photos of the synthetic set")
+    ap.add_argument("--per-bin", type=int, default=16)
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--real", default=str(SHARED / "data"), help="shared/data root (real homography pairs); '' to skip")
+    ap.add_argument("--resize", type=int, default=512, help="longest side of the real pairs")
+    ap.add_argument("--output", default=str(REPO / "benchmarks" / "results" / "paper_effect.json"))
+    ap.add_argument("--plots", default=str(REPO / "docs"), help="folder of the plots")
+    a = ap.parse_args(argv)
+    from adamatcher_jax.evaluation.scale_pairs import ScaleBinnedPairs, ScaleSetConfig, summarize
+
+    specs = [_weights(m, a.step) for m in a.model]
+    models = {n: w for n, _, w in specs}
+    runs = {n: r for n, r, _ in specs if r is not None}
+    t0 = time.time()
+    pairs = ScaleBinnedPairs(a.photos, ScaleSetConfig(size=a.size, per_bin=a.per_bin, seed=a.seed))
+    res = {"synthetic": _synthetic(models, pairs)}
+    if a.real:
+        res["real"] = _real(models, Path(a.real), a.resize)
+    plots = Path(a.plots)
+    plots.mkdir(parents=True, exist_ok=True)
+    summary = {}
+    for source, by_model in res.items():
+        rows = {n: summarize(recs) for n, recs in by_model.items()}
+        summary[source] = rows
+        print(f"\n## {source} pairs\n\n{_table(rows)}")
+        _plot(rows, plots / f"paper_effect_{source}.png", source)
+    hours = _training(runs, plots / "paper_effect_training.png") if runs else {}
+    meta = {
+        "models": {n: str(w) for n, w in models.items()},
+        "step": a.step,
+        "synthetic": {"photos": a.photos, "per_bin": a.per_bin, "seed": a.seed, "size": a.size},
+        "real": {"root": a.real, "resize": a.resize},
+        "training_wall_hours": hours,
+        "eval_seconds": time.time() - t0,
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+    out = Path(a.output)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"meta": meta, "summary": summary, "pairs": res}, indent=1, default=float))
+    print(f"\ntraining wall hours: {hours}\nwrote {out} and {plots}/paper_effect_*.png")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,145 @@
+"""The one-to-one (LoFTR) ablation of adaptive assignment, and the scale-binned evaluation set."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from adamatcher_jax import AdaMatcher, tiny
+from adamatcher_jax.losses import dual_softmax_loss
+from adamatcher_jax.matching import assignment, refinement
+from adamatcher_jax.supervision import homography_ground_truth, one_to_one_targets
+
+from .conftest import DATA, REPO, require
+
+ZOOM2 = np.array([[2.0, 0, -64.0], [0, 2.0, -64.0], [0, 0, 1]], np.float32)  # 2x zoom about the centre of 128x128
+
+
+def test_one_to_one_targets_are_mutual_nearest_cells():
+    gt = homography_ground_truth(ZOOM2, (128, 128), (128, 128))
+    c = gt.coarse
+    valid, target = (np.asarray(x) for x in one_to_one_targets(c))
+    v0, t0, v1, t1 = (np.asarray(x) for x in (c.valid0, c.target0, c.valid1, c.target1))
+    assert valid.sum() > 0
+    i = np.nonzero(valid)[0]
+    # every positive is a many-to-one positive both ways, and points back to its own cell
+    assert v0[i].all() and (target[i] == t0[i]).all() and v1[target[i]].all() and (t1[target[i]] == i).all()
+    assert len(set(target[i].tolist())) == len(i)  # no two image-0 cells share a partner
+    # the many-to-one ground truth has many image-1 cells per image-0 cell under a 2x zoom
+    assert v1.sum() > 2 * valid.sum()
+    # without a scale change both assignments agree
+    same = homography_ground_truth(np.eye(3, dtype=np.float32), (128, 128), (128, 128)).coarse
+    vs, ts = one_to_one_targets(same)
+    np.testing.assert_array_equal(np.asarray(vs), np.asarray(same.valid0))
+    np.testing.assert_array_equal(np.asarray(ts)[np.asarray(vs)], np.asarray(same.target0)[np.asarray(same.valid0)])
+
+
+def test_dual_softmax_loss_and_rows():
+    cfg = tiny(assignment="one_to_one", scale_alignment=False)
+    gt = homography_ground_truth(ZOOM2, (256, 256), (256, 256))
+    valid, target = one_to_one_targets(gt.coarse)
+    k = jax.random.split(jax.random.key(0), 2)
+    y0 = jax.random.normal(k[0], (1024, cfg.d_model))
+    y1 = jax.random.normal(k[1], (1024, cfg.d_model))
+    m = jnp.ones((32, 32), bool)
+
+    def loss(y0):
+        s = assignment.coarse_scores(y0, y1, cfg.temperature)
+        return dual_softmax_loss(s.p0, s.p1, gt, m, m)[0]
+
+    val, grad = jax.value_and_grad(loss)(y0)
+    assert np.isfinite(float(val)) and float(val) > 0
+    assert np.isfinite(np.asarray(grad)).all() and float(jnp.abs(grad).max()) > 0
+    # a perfect dual softmax on the positives costs (almost) nothing
+    p = np.zeros((1024, 1024), np.float32)
+    p[np.nonzero(valid)[0], np.asarray(target)[np.asarray(valid)]] = 1.0
+    assert float(dual_softmax_loss(jnp.asarray(p.T), jnp.asarray(p), gt, m, m)[0]) < float(val) * 1e-3
+    # rows: direction 0, predictions are mutual nearest neighbours, padded with ground truth
+    s = assignment.coarse_scores(y0, y1, cfg.temperature)
+    n_rows = assignment.num_train_rows(1024, 1024)
+    r = assignment.one_to_one_training_rows(s, valid, target, m, m, jax.random.key(1), n_rows, cfg.one_to_one_threshold)
+    assert int(r.direction) == 0 and r.query.shape == (n_rows,) and int(r.valid.sum()) == n_rows
+    q, t = np.asarray(r.query), np.asarray(r.partner)
+    pads = np.asarray(r.valid) & (np.asarray(valid)[q]) & (np.asarray(target)[q] == t)
+    assert pads.sum() >= assignment.MIN_GT_PADS  # random features: the rows are ground-truth pads
+    # the refinement of the ablation has a fixed 5x5 window
+    assert refinement.refine_canvases(cfg) == (5,) and float(refinement.refine_scale(jnp.float32(3.0), cfg)) == 1.0
+    assert float(refinement.refine_scale(jnp.float32(3.0), tiny())) == 3.0 and len(refinement.refine_canvases(tiny())) > 1
+
+
+@pytest.mark.slow
+def test_one_to_one_training_steps_lower_the_loss_and_the_model_matches():
+    from adamatcher_jax.training.data import SyntheticConfig, SyntheticPairs, batches, list_images
+    from adamatcher_jax.training.step import OptimConfig, init_state, make_optimizer, make_train_step
+
+    cfg = tiny(assignment="one_to_one", scale_alignment=False)
+    src = SyntheticPairs(list_images(require(DATA / "natural")), SyntheticConfig(size=256), seed=0)
+    batch = next(batches(src, 1, num_threads=1))
+    tx = make_optimizer(OptimConfig(lr=1e-3, warmup_steps=0))
+    model = AdaMatcher(cfg, rngs=nnx.Rngs(0))
+    gd, state = init_state(model, tx)
+    step = jax.jit(make_train_step(gd, tx), donate_argnums=0)
+    losses, norms = [], []
+    for _ in range(4):
+        state, m = step(state, batch, jax.random.key(0))
+        losses.append(float(m["loss"]))
+        norms.append(float(m["grad_norm"]))
+    assert all(np.isfinite(norms)) and min(norms) > 0
+    assert all(np.isfinite(losses)) and losses[-1] < losses[0]
+    # the one-to-one objective ran (only it reports its positives), in direction 0
+    assert float(m["matching_direction"]) == 0 and float(m["one_to_one_positives"]) > 0 and float(m["fine_rows"]) > 0
+    # inference of the trained ablation: direction 0, only valid finite matches
+    trained = nnx.merge(gd, state.params, state.rest)
+    trained.eval()
+    out = trained(jnp.asarray(batch["image0"][0]), jnp.asarray(batch["image1"][0]))
+    assert int(out.direction) == 0 and np.isfinite(np.asarray(out.keypoints0)).all()
+
+
+def test_shipped_paper_effect_configs_differ_only_in_assignment():
+    from adamatcher_jax.training.run_config import load_config
+
+    a = load_config(REPO / "configs" / "paper_effect_adaptive.json").to_dict()
+    b = load_config(REPO / "configs" / "paper_effect_one_to_one.json").to_dict()
+    assert b["model"]["overrides"] == {"assignment": "one_to_one", "scale_alignment": False}
+    assert a["model"]["overrides"] == {}
+    a["model"]["overrides"] = b["model"]["overrides"] = {}
+    assert a == b  # same data stream, seed, preset, steps, optimizer
+
+
+def test_scale_binned_pairs_are_deterministic_and_in_their_bins():
+    from adamatcher_jax.evaluation.scale_pairs import (
+        SCALE_BINS,
+        ScaleBinnedPairs,
+        ScaleSetConfig,
+        homography_scale,
+        pair_metrics,
+        scale_bin,
+        summarize,
+    )
+
+    photos = require(DATA / "homography")
+    cfg = ScaleSetConfig(size=128, per_bin=2, seed=3)
+    a, b = ScaleBinnedPairs(photos, cfg), ScaleBinnedPairs(photos, cfg)
+    assert len(a) == 2 * len(SCALE_BINS)
+    recs = []
+    for i in range(len(a)):
+        p, q = a[i], b[i]
+        np.testing.assert_array_equal(p["image0"], q["image0"])
+        np.testing.assert_array_equal(p["H_0to1"], q["H_0to1"])
+        lo, hi = SCALE_BINS[p["bin"]]
+        assert p["bin"] == i // 2 and lo <= p["ratio"] <= hi
+        assert scale_bin(homography_scale(p["H_0to1"], (63.5, 63.5))) == p["bin"]
+        # perfect matches: every one correct, the homography recovered
+        g = np.stack(np.meshgrid(np.arange(8, 120, 16.0), np.arange(8, 120, 16.0)), -1).reshape(-1, 2)
+        from adamatcher_jax.evaluation.metrics import warp_points
+
+        r = pair_metrics(g, warp_points(g, p["H_0to1"]), p["H_0to1"], (128, 128))
+        assert r["precision"] == 1.0 and r["correct"] == len(g) and r["corner_error"] < 0.1 and r["mean_reprojection_error"] < 1e-3
+        recs.append({"bin": p["bin"], **r})
+    assert a[0]["ratio"] != ScaleBinnedPairs(photos, ScaleSetConfig(size=128, per_bin=2, seed=4))[0]["ratio"]
+    rows = summarize(recs + [{"bin": 0, **pair_metrics(np.zeros((0, 2)), np.zeros((0, 2)), np.eye(3), (128, 128))}])
+    assert [r["pairs"] for r in rows] == [3, 2, 2, 2]
+    assert rows[0]["homography_acc@3px"] == pytest.approx(2 / 3) and rows[1]["homography_acc@5px"] == 1.0
+    assert rows[0]["correct_per_pair"] == pytest.approx(2 * len(g) / 3)
+    assert scale_bin(0.9) is None and scale_bin(5.0) == 3 and scale_bin(1.5) == 1
