@@ -157,13 +157,15 @@ def _training(runs: dict, path: Path) -> dict:
             y = np.array([r["loss"] for r in tr])
             k = min(20, len(y))
             loss[name] = (s[k - 1 :], np.convolve(y, np.ones(k) / k, mode="valid"))
-            hours[name] = float(sum(10 / r["steps_per_s"] for r in tr if r.get("steps_per_s")) / 3600)
+            prev = np.concatenate([[0], s[:-1]])  # steps since the previous log (a resume starts a new count)
+            hours[name] = float(sum((n - p) / r["steps_per_s"] for n, p, r in zip(s, prev, tr) if r.get("steps_per_s")) / 3600)
         if vr:
             val[name] = ([r["step"] for r in vr], [r["val"].get("precision@3px", np.nan) for r in vr])
     if loss:
-        left = line_plot(loss, xlabel="step", ylabel="training loss (mean of 20 logs)", title="training")
-        right = line_plot(val, xlabel="step", ylabel="val precision@3px", title="validation", ylim=(0, 1)) if val else left * 0 + 255
-        save_rgb(path, np.concatenate([left, right], 1))
+        panels = [line_plot(loss, xlabel="step", ylabel="training loss (mean of 20 logs)", title="training")]
+        if val:
+            panels.append(line_plot(val, xlabel="step", ylabel="val precision@3px", title="validation", ylim=(0, 1)))
+        save_rgb(path, np.concatenate(panels, 1))
     return hours
 
 

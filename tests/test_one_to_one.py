@@ -143,3 +143,35 @@ def test_scale_binned_pairs_are_deterministic_and_in_their_bins():
     assert rows[0]["homography_acc@3px"] == pytest.approx(2 / 3) and rows[1]["homography_acc@5px"] == 1.0
     assert rows[0]["correct_per_pair"] == pytest.approx(2 * len(g) / 3)
     assert scale_bin(0.9) is None and scale_bin(5.0) == 3 and scale_bin(1.5) == 1
+
+
+@pytest.mark.slow
+def test_paper_effect_script_tables_both_models(tmp_path):
+    """benchmarks/paper_effect.py on two (untrained) tiny models, one of them given as a run
+    directory: per-bin rows for both models, the plots, and the run's training hours."""
+    import importlib.util
+    import json
+
+    from adamatcher_jax.convert import save_npz
+
+    spec = importlib.util.spec_from_file_location("paper_effect", REPO / "benchmarks" / "paper_effect.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    ada = tmp_path / "ada.npz"
+    save_npz(AdaMatcher(tiny(max_matches=64), rngs=nnx.Rngs(0)), ada)
+    run = tmp_path / "run"
+    run.mkdir()
+    save_npz(AdaMatcher(tiny(max_matches=64, assignment="one_to_one", scale_alignment=False), rngs=nnx.Rngs(0)), run / "model.npz")
+    logs = [{"step": s, "loss": 3.0 - s / 100, "steps_per_s": 0.5} for s in range(10, 60, 10)] + [{"step": 50, "val": {"precision@3px": 0.2}}]
+    (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in logs) + "\n")
+    out = tmp_path / "pe.json"
+    argv = ["--model", f"adaptive={ada}", "--model", f"one_to_one={run}", "--per-bin", "1", "--size", "128", "--real", ""]
+    assert mod.main(argv + ["--output", str(out), "--plots", str(tmp_path)]) == 0
+    res = json.loads(out.read_text())
+    for name in ("adaptive", "one_to_one"):
+        rows = res["summary"]["synthetic"][name]
+        assert [r["bin"] for r in rows] == ["[1, 1.5)", "[1.5, 2.5)", "[2.5, 3.5)", "[3.5, 5]"] and all(r["pairs"] == 1 for r in rows)
+        assert len(res["pairs"]["synthetic"][name]) == 4
+    assert res["meta"]["training_wall_hours"]["one_to_one"] == pytest.approx(5 * 10 / 0.5 / 3600)
+    for f in ("paper_effect_synthetic.png", "paper_effect_training.png"):
+        assert (tmp_path / f).stat().st_size > 1000
