@@ -139,23 +139,36 @@ def adamatcher_loss(pred: LossInputs, gt: GroundTruth, mask0_d8=None, mask1_d8=N
     pred: `LossInputs`; gt: `supervision.GroundTruth`; mask_d8 [h, w] bool: valid cells of padded
     inputs; scale0/1 [2]: input -> original pixels.
     Returns (total, terms) with terms cas0, cas1, cas, matching, matching_direction, refine,
-    refine_dir0, refine_dir1, fine_rows, fine_correct.
+    refine_dir0, refine_dir1, fine_rows, fine_kept, fine_correct, total.
     """
+
+    def matching(p0, p1, m0, m1):
+        l_m, m_dir = matching_loss(p0, p1, gt, m0, m1)
+        return l_m, m_dir, {}
+
+    return _pair_loss(pred, gt, (mask0_d8, mask1_d8), (scale0, scale1), matching, gate_on_patches=True)
+
+
+def _pair_loss(pred: LossInputs, gt: GroundTruth, masks, scales, matching, *, gate_on_patches: bool):
+    """The total and terms of one pair: co-visibility terms, `matching(p0, p1, m0, m1) -> (loss,
+    direction, extra terms)` and the refinement loss. gate_on_patches: without a co-visible patch
+    in both images the total is L_cas alone (official)."""
     cas0, cas1, p0, p1, rows, has_patches = pred
     h0, w0 = cas0.shape
     h1, w1 = cas1.shape
-    m0 = jnp.ones((h0, w0), bool) if mask0_d8 is None else jnp.asarray(mask0_d8, bool)
-    m1 = jnp.ones((h1, w1), bool) if mask1_d8 is None else jnp.asarray(mask1_d8, bool)
-    sc0 = jnp.ones((2,), jnp.float32) if scale0 is None else jnp.asarray(scale0, jnp.float32)
-    sc1 = jnp.ones((2,), jnp.float32) if scale1 is None else jnp.asarray(scale1, jnp.float32)
+    m0 = jnp.ones((h0, w0), bool) if masks[0] is None else jnp.asarray(masks[0], bool)
+    m1 = jnp.ones((h1, w1), bool) if masks[1] is None else jnp.asarray(masks[1], bool)
+    sc0 = jnp.ones((2,), jnp.float32) if scales[0] is None else jnp.asarray(scales[0], jnp.float32)
+    sc1 = jnp.ones((2,), jnp.float32) if scales[1] is None else jnp.asarray(scales[1], jnp.float32)
     l_cas0 = covisibility_loss(cas0, gt.covis0, m0)
     l_cas1 = covisibility_loss(cas1, gt.covis1, m1)
     l_cas = l_cas0 + l_cas1
-    l_m, m_dir = matching_loss(p0, p1, gt, m0, m1)
+    l_m, m_dir, extra = matching(p0, p1, m0, m1)
     l_ref, n_keep, n_corr = refinement_loss(rows, gt, w0, w1, sc0, sc1)
     d1 = rows.direction == 1
-    has = jnp.asarray(has_patches, bool)
-    total = jnp.where(has, CAS_WEIGHT * l_cas + MATCH_WEIGHT * l_m + FINE_WEIGHT * l_ref, l_cas)
+    total = CAS_WEIGHT * l_cas + MATCH_WEIGHT * l_m + FINE_WEIGHT * l_ref
+    if gate_on_patches:
+        total = jnp.where(jnp.asarray(has_patches, bool), total, l_cas)
     terms = {
         "cas0": l_cas0,
         "cas1": l_cas1,
@@ -168,6 +181,7 @@ def adamatcher_loss(pred: LossInputs, gt: GroundTruth, mask0_d8=None, mask1_d8=N
         "fine_rows": jnp.sum(rows.valid),
         "fine_kept": n_keep,
         "fine_correct": n_corr,
+        **extra,
         "total": total,
     }
     return total, terms
@@ -191,34 +205,12 @@ def dual_softmax_loss(p0, p1, gt: GroundTruth, mask0_d8, mask1_d8):
 def one_to_one_loss(pred: LossInputs, gt: GroundTruth, mask0_d8=None, mask1_d8=None, scale0=None, scale1=None):
     """Total loss of the one-to-one ablation for one pair: the co-visibility terms of AdaMatcher
     (the interaction module is shared), LoFTR's dual-softmax focal loss, and the refinement loss of
-    the rows (direction 0, fixed window). Same arguments and term names as `adamatcher_loss`
-    (`matching` is the dual-softmax term, `matching_direction` is 0)."""
-    cas0, cas1, p0, p1, rows, _ = pred
-    h0, w0 = cas0.shape
-    h1, w1 = cas1.shape
-    m0 = jnp.ones((h0, w0), bool) if mask0_d8 is None else jnp.asarray(mask0_d8, bool)
-    m1 = jnp.ones((h1, w1), bool) if mask1_d8 is None else jnp.asarray(mask1_d8, bool)
-    sc0 = jnp.ones((2,), jnp.float32) if scale0 is None else jnp.asarray(scale0, jnp.float32)
-    sc1 = jnp.ones((2,), jnp.float32) if scale1 is None else jnp.asarray(scale1, jnp.float32)
-    l_cas0 = covisibility_loss(cas0, gt.covis0, m0)
-    l_cas1 = covisibility_loss(cas1, gt.covis1, m1)
-    l_cas = l_cas0 + l_cas1
-    l_m, n_pos = dual_softmax_loss(p0, p1, gt, m0, m1)
-    l_ref, n_keep, n_corr = refinement_loss(rows, gt, w0, w1, sc0, sc1)
-    total = CAS_WEIGHT * l_cas + MATCH_WEIGHT * l_m + FINE_WEIGHT * l_ref
-    terms = {
-        "cas0": l_cas0,
-        "cas1": l_cas1,
-        "cas": l_cas,
-        "matching": l_m,
-        "matching_direction": jnp.int32(0),
-        "refine": l_ref,
-        "refine_dir0": l_ref,
-        "refine_dir1": jnp.float32(0.0) * l_ref,
-        "fine_rows": jnp.sum(rows.valid),
-        "fine_kept": n_keep,
-        "fine_correct": n_corr,
-        "one_to_one_positives": n_pos,
-        "total": total,
-    }
-    return total, terms
+    the rows (direction 0, fixed window); no gating on co-visible patches (LoFTR has none). Same
+    arguments and terms as `adamatcher_loss` (`matching` is the dual-softmax term,
+    `matching_direction` 0) plus `one_to_one_positives`."""
+
+    def matching(p0, p1, m0, m1):
+        l_m, n_pos = dual_softmax_loss(p0, p1, gt, m0, m1)
+        return l_m, jnp.int32(0), {"one_to_one_positives": n_pos}
+
+    return _pair_loss(pred, gt, (mask0_d8, mask1_d8), (scale0, scale1), matching, gate_on_patches=False)

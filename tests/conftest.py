@@ -69,3 +69,30 @@ def assert_same_matches(k0, k1, r0, r1, atol=1e-3):
     i, j = order(k0, k1), order(r0, r1)
     np.testing.assert_allclose(k0[i], r0[j], atol=atol)
     np.testing.assert_allclose(k1[i], r1[j], atol=atol)
+
+
+def steps_on_one_pair(model_cfg, images, steps: int = 4):
+    """`steps` AdamW steps (lr 1e-3, no warm-up) of the jitted training step on ONE synthetic pair
+    of `images`; asserts finite, non-zero gradients, a lower loss at the end and finite parameters.
+    Returns (graphdef, state, batch, last metrics)."""
+    import jax
+    from flax import nnx
+
+    from adamatcher_jax import AdaMatcher
+    from adamatcher_jax.training.data import SyntheticConfig, SyntheticPairs, batches, list_images
+    from adamatcher_jax.training.step import OptimConfig, init_state, make_optimizer, make_train_step
+
+    src = SyntheticPairs(list_images(images), SyntheticConfig(size=256), seed=0)
+    batch = next(batches(src, 1, num_threads=1))
+    tx = make_optimizer(OptimConfig(lr=1e-3, warmup_steps=0))
+    gd, state = init_state(AdaMatcher(model_cfg, rngs=nnx.Rngs(0)), tx)
+    step = jax.jit(make_train_step(gd, tx), donate_argnums=0)
+    losses, norms = [], []
+    for _ in range(steps):
+        state, m = step(state, batch, jax.random.key(0))
+        losses.append(float(m["loss"]))
+        norms.append(float(m["grad_norm"]))
+    assert all(np.isfinite(norms)) and min(norms) > 0, norms
+    assert all(np.isfinite(losses)) and losses[-1] < losses[0], losses
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state.params))
+    return gd, state, batch, m

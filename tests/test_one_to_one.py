@@ -11,7 +11,7 @@ from adamatcher_jax.losses import dual_softmax_loss
 from adamatcher_jax.matching import assignment, refinement
 from adamatcher_jax.supervision import homography_ground_truth, one_to_one_targets
 
-from .conftest import DATA, REPO, require
+from .conftest import DATA, REPO, require, steps_on_one_pair
 
 ZOOM2 = np.array([[2.0, 0, -64.0], [0, 2.0, -64.0], [0, 0, 1]], np.float32)  # 2x zoom about the centre of 128x128
 
@@ -70,23 +70,8 @@ def test_dual_softmax_loss_and_rows():
 
 @pytest.mark.slow
 def test_one_to_one_training_steps_lower_the_loss_and_the_model_matches():
-    from adamatcher_jax.training.data import SyntheticConfig, SyntheticPairs, batches, list_images
-    from adamatcher_jax.training.step import OptimConfig, init_state, make_optimizer, make_train_step
-
     cfg = tiny(assignment="one_to_one", scale_alignment=False)
-    src = SyntheticPairs(list_images(require(DATA / "natural")), SyntheticConfig(size=256), seed=0)
-    batch = next(batches(src, 1, num_threads=1))
-    tx = make_optimizer(OptimConfig(lr=1e-3, warmup_steps=0))
-    model = AdaMatcher(cfg, rngs=nnx.Rngs(0))
-    gd, state = init_state(model, tx)
-    step = jax.jit(make_train_step(gd, tx), donate_argnums=0)
-    losses, norms = [], []
-    for _ in range(4):
-        state, m = step(state, batch, jax.random.key(0))
-        losses.append(float(m["loss"]))
-        norms.append(float(m["grad_norm"]))
-    assert all(np.isfinite(norms)) and min(norms) > 0
-    assert all(np.isfinite(losses)) and losses[-1] < losses[0]
+    gd, state, batch, m = steps_on_one_pair(cfg, require(DATA / "natural"))
     # the one-to-one objective ran (only it reports its positives), in direction 0
     assert float(m["matching_direction"]) == 0 and float(m["one_to_one_positives"]) > 0 and float(m["fine_rows"]) > 0
     # inference of the trained ablation: direction 0, only valid finite matches

@@ -14,9 +14,9 @@ from adamatcher_jax.training.checkpoint import Checkpointer, TrainCheckpointErro
 from adamatcher_jax.training.data import SyntheticConfig, SyntheticPairs, batches, list_images
 from adamatcher_jax.training.loop import train
 from adamatcher_jax.training.run_config import load_config
-from adamatcher_jax.training.step import OptimConfig, init_state, make_optimizer, make_train_step
+from adamatcher_jax.training.step import init_state, make_optimizer
 
-from .conftest import DATA, REPO, require
+from .conftest import DATA, REPO, require, steps_on_one_pair
 
 pytestmark = pytest.mark.slow
 
@@ -91,20 +91,7 @@ def test_gradient_finite_nonzero_and_steps_lower_the_loss(runs):
     """The issue-3 check: on ONE synthetic pair, the total loss has finite, non-zero gradients and a
     few AdamW steps lower it."""
     cfg, _, _ = runs
-    src = SyntheticPairs(list_images(cfg.data.images), SyntheticConfig(size=256), seed=0)
-    batch = next(batches(src, 1, num_threads=1))
-    tx = make_optimizer(OptimConfig(lr=1e-3, warmup_steps=0))
-    gd, state = init_state(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), tx)
-    step = jax.jit(make_train_step(gd, tx), donate_argnums=0)
-    losses, norms = [], []
-    for _ in range(4):
-        state, m = step(state, batch, jax.random.key(0))
-        losses.append(float(m["loss"]))
-        norms.append(float(m["grad_norm"]))
-    assert all(np.isfinite(norms)) and min(norms) > 0
-    assert all(np.isfinite(losses)) and losses[-1] < losses[0]
-    leaves = jax.tree.leaves(state.params)
-    assert all(np.isfinite(np.asarray(x)).all() for x in leaves)
+    steps_on_one_pair(tiny(), cfg.data.images)
 
 
 def test_incompatible_or_corrupt_checkpoint_is_refused(runs, tmp_path):
