@@ -150,14 +150,15 @@ def _training(runs: dict, path: Path) -> dict:
     loss, val, hours = {}, {}, {}
     for name, run in runs.items():
         recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
-        tr = [r for r in recs if "loss" in r]
-        vr = [r for r in recs if "val" in r]
+        # a resumed run logs the steps after its last checkpoint again: keep the last record of a step
+        tr = sorted({r["step"]: r for r in recs if "loss" in r}.values(), key=lambda r: r["step"])
+        vr = sorted({r["step"]: r for r in recs if "val" in r}.values(), key=lambda r: r["step"])
         if tr:
             s = np.array([r["step"] for r in tr])
             y = np.array([r["loss"] for r in tr])
             k = min(20, len(y))
             loss[name] = (s[k - 1 :], np.convolve(y, np.ones(k) / k, mode="valid"))
-            prev = np.concatenate([[0], s[:-1]])  # steps since the previous log (a resume starts a new count)
+            prev = np.concatenate([[0], s[:-1]])  # steps since the previous log
             hours[name] = float(sum((n - p) / r["steps_per_s"] for n, p, r in zip(s, prev, tr) if r.get("steps_per_s")) / 3600)
         if vr:
             val[name] = ([r["step"] for r in vr], [r["val"].get("precision@3px", np.nan) for r in vr])

@@ -148,6 +148,7 @@ def test_paper_effect_script_tables_both_models(tmp_path):
     run.mkdir()
     save_npz(AdaMatcher(tiny(max_matches=64, assignment="one_to_one", scale_alignment=False), rngs=nnx.Rngs(0)), run / "model.npz")
     logs = [{"step": s, "loss": 3.0 - s / 100, "steps_per_s": 0.5} for s in range(10, 60, 10)]
+    logs += [{"step": 40, "loss": 2.6, "steps_per_s": 0.5}, {"step": 50, "loss": 2.5, "steps_per_s": 0.5}]  # resumed after step 30
     logs.append({"step": 50, "val": {"precision@3px": 0.2}})
     (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in logs) + "\n")
     out = tmp_path / "pe.json"

@@ -1,0 +1,219 @@
+"""Inference profile per stage: wall time, XLA cost-model FLOPs and bytes, achieved FLOP/s.
+
+    python benchmarks/profile_inference.py [--cases 480x640,640pad,832pad] [--repeats 5] [--weights W | --preset tiny]
+
+Each stage is its own jitted function fed with the previous stage's outputs (eval mode, the
+model's matmul precision): backbone (both images), interaction (position encoding + co-visible
+feature interaction), coarse (adaptive assignment + slot selection), fine (scale-aligned
+refinement, the inference loop), assembly (keypoints); plus the whole forward as one program.
+The float32 matmul rate of this machine is measured in the same run (a jitted 2048x2048 matmul
+chain), and every stage's cost-model FLOP/s is given as a fraction of it. The inputs are those of
+`benchmarks/inference.py` (default weights: the fixture weights = the official outdoor config).
+Prints a table per case and writes benchmarks/results/profile_inference_<device>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+SHARED = Path(os.environ.get("ADAMATCHER_SHARED", REPO.parent / "shared"))
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(HERE))
+
+STAGES = ("backbone", "interaction", "coarse", "fine", "assembly")
+
+
+def _cost(compiled) -> dict:
+    ca = compiled.cost_analysis()
+    if isinstance(ca, list | tuple):
+        ca = ca[0] if ca else {}
+    ca = ca or {}
+    return {"flops": float(ca.get("flops", 0.0)), "bytes": float(ca.get("bytes accessed", 0.0))}
+
+
+def _stage_functions(model):
+    """Pure functions of (state, inputs) for each stage, wired as `AdaMatcher._forward`."""
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from adamatcher_jax.matching import assignment, refinement
+    from adamatcher_jax.nn.fine import FinePair
+    from adamatcher_jax.nn.model import assemble_matches
+    from adamatcher_jax.types import Intermediates
+
+    graphdef, _ = nnx.split(model)
+    cfg = model.cfg
+
+    def masks(mask0, mask1):
+        return mask0[::8, ::8], mask1[::8, ::8], mask0[::32, ::32], mask1[::32, ::32]
+
+    def backbone(state, im0, im1):
+        return nnx.merge(graphdef, state).features(im0, im1)
+
+    def interaction(state, feats, mask0, mask1):
+        m0, m1, _, _ = masks(mask0, mask1)
+        return nnx.merge(graphdef, state).interact(feats.f8_0, feats.f8_1, m0, m1)
+
+    def coarse(state, inter, mask0, mask1):
+        m0, m1, l0, l1 = masks(mask0, mask1)
+        c = assignment.coarse_assignment(inter.y0, inter.y1, inter.cas0, inter.cas1, m0, m1, l0, l1, cfg)
+        slots, num = assignment.select_slots(c.proposals, cfg.max_matches)
+        return c, slots, num
+
+    def fine(state, feats, inter, c, slots, num, w0: int, w1: int):
+        m = nnx.merge(graphdef, state)
+        return m.fine_module.refine(
+            FinePair(feats.f2_0, feats.f2_1, inter.y0, inter.y1, w0, w1),
+            slots.cell0,
+            slots.cell1,
+            c.direction,
+            refinement.refine_scale(c.scale, cfg),
+            jnp.minimum(num, slots.valid.shape[0]),
+            canvas_sizes=refinement.refine_canvases(cfg),
+            chunk=cfg.fine_chunk,
+        )
+
+    def assembly(state, feats, inter, c, slots, fine_out, num, w0: int, w1: int):
+        one = jnp.ones((2,), jnp.float32)
+        return assemble_matches(Intermediates(feats, inter, c, slots, fine_out), num, (w0, w1), (one, one), cfg.max_matches)
+
+    def whole(state, im0, im1, mask0, mask1):
+        return nnx.merge(graphdef, state)(im0, im1, mask0, mask1)
+
+    return {"backbone": backbone, "interaction": interaction, "coarse": coarse, "fine": fine, "assembly": assembly, "whole": whole}
+
+
+def profile_case(model, im0, im1, mask0, mask1, repeats: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+    from train_throughput import _median_ms
+
+    fns = _stage_functions(model)
+    _, state = nnx.split(model)
+    im0, im1 = jnp.asarray(im0, jnp.float32), jnp.asarray(im1, jnp.float32)
+    mask0 = jnp.ones(im0.shape[:2], bool) if mask0 is None else jnp.asarray(mask0, bool)
+    mask1 = jnp.ones(im1.shape[:2], bool) if mask1 is None else jnp.asarray(mask1, bool)
+    w0, w1 = im0.shape[1] // 8, im1.shape[1] // 8
+    out, res = {}, {}
+
+    def run(name, fn, *args):
+        t = time.perf_counter()
+        compiled = jax.jit(fn).lower(state, *args).compile()
+        compile_s = time.perf_counter() - t
+        value = jax.block_until_ready(compiled(state, *args))
+        ms = _median_ms(lambda: compiled(state, *args), repeats)
+        res[name] = {"ms": ms, "compile_s": compile_s, **_cost(compiled)}
+        return value
+
+    with jax.default_matmul_precision(model.cfg.precision):
+        feats = run("backbone", fns["backbone"], im0, im1)
+        inter = run("interaction", fns["interaction"], feats, mask0, mask1)
+        c, slots, num = run("coarse", fns["coarse"], inter, mask0, mask1)
+        fine_fn = lambda st, f, i, c_, s, n: fns["fine"](st, f, i, c_, s, n, w0, w1)  # noqa: E731
+        fine_out = run("fine", fine_fn, feats, inter, c, slots, num)
+        asm = lambda st, f, i, c_, s, fo, n: fns["assembly"](st, f, i, c_, s, fo, n, w0, w1)  # noqa: E731
+        matches = run("assembly", asm, feats, inter, c, slots, fine_out, num)
+        run("whole", fns["whole"], im0, im1, mask0, mask1)
+    out["stages"] = res
+    out["matches"] = int(jnp.sum(matches.valid))
+    out["scale"] = float(c.scale)
+    out["canvas"] = int(refinement_canvas(model.cfg, c.scale))
+    return out
+
+
+def refinement_canvas(cfg, scale):
+    from adamatcher_jax.matching import refinement
+
+    sizes = refinement.refine_canvases(cfg)
+    return sizes[int(refinement.canvas_index(refinement.window_size(refinement.refine_scale(scale, cfg)), sizes))]
+
+
+def _case_inputs(case: str, inputs):
+    """The cases of benchmarks/inference.py, or HxW: its 480x640 pair resized (quick runs)."""
+    import re
+
+    if re.fullmatch(r"\d+x\d+", case) and case != "480x640":
+        import cv2
+
+        h, w = (int(v) for v in case.split("x"))
+        if h % 32 or w % 32:
+            raise SystemExit(f"case {case}: sides must be multiples of 32")
+        im0, im1, _ = inputs("480x640")
+        return cv2.resize(im0, (w, h)), cv2.resize(im1, (w, h)), {}
+    return inputs(case)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cases", default="480x640,640pad,832pad")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--weights", default=None, help="default: shared/reference/weights.npz (official outdoor config)")
+    ap.add_argument("--preset", default=None, help="random weights of a preset instead (e.g. tiny, for a quick run)")
+    ap.add_argument("--output", default=None)
+    a = ap.parse_args(argv)
+    import jax
+    from flax import nnx
+    from inference import _inputs
+    from train_throughput import matmul_rate
+
+    from adamatcher_jax.config import PRESETS
+    from adamatcher_jax.convert import load_official
+    from adamatcher_jax.nn.model import AdaMatcher
+
+    if a.preset:
+        model = AdaMatcher(PRESETS[a.preset](), rngs=nnx.Rngs(0))
+        model.eval()
+        source = f"random {a.preset}"
+    else:
+        w = Path(a.weights) if a.weights else SHARED / "reference" / "weights.npz"
+        model = load_official(w)
+        source = str(w)
+    rate = matmul_rate()
+    print(f"float32 matmul rate: {rate:.1f} GFLOP/s ({jax.devices()[0].platform})")
+    results = []
+    for case in a.cases.split(","):
+        im0, im1, kw = _case_inputs(case, _inputs)
+        r = {"case": case, "hw0": list(im0.shape[:2]), **profile_case(model, im0, im1, kw.get("mask0"), kw.get("mask1"), a.repeats)}
+        for s in r["stages"].values():
+            s["gflops_per_s"] = s["flops"] / (s["ms"] / 1e3) / 1e9 if s["ms"] > 0 else 0.0
+            s["fraction_of_matmul_rate"] = s["gflops_per_s"] / rate
+        results.append(r)
+        print(f"\n{case} {r['hw0'][0]}x{r['hw0'][1]}: {r['matches']} matches, scale {r['scale']:.3f}, fine canvas {r['canvas']}")
+        print(f"{'stage':>12} {'ms':>9} {'GFLOP':>9} {'MB moved':>9} {'GFLOP/s':>8} {'of matmul':>9}")
+        for name in (*STAGES, "whole"):
+            s = r["stages"][name]
+            print(
+                f"{name:>12} {s['ms']:9.1f} {s['flops'] / 1e9:9.2f} {s['bytes'] / 1e6:9.1f} {s['gflops_per_s']:8.1f} "
+                f"{s['fraction_of_matmul_rate']:9.3f}"
+            )
+        total = sum(r["stages"][n]["ms"] for n in STAGES)
+        print(f"{'sum':>12} {total:9.1f}")
+    meta = {
+        "benchmark": "profile_inference",
+        "weights": source,
+        "matmul_rate_gflops": rate,
+        "repeats": a.repeats,
+        "device": str(jax.devices()[0]),
+        "jax": jax.__version__,
+        "machine": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+    out = Path(a.output or REPO / "benchmarks" / "results" / f"profile_inference_{jax.devices()[0].platform}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"meta": meta, "results": results}, indent=2))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
