@@ -66,7 +66,13 @@ def _checkpoint_weights(run: Path, step: int) -> Path:
     return out
 
 
-def _synthetic(models, pairs):
+def _thresholds(t: float | None) -> dict:
+    """--threshold: the proposal threshold of both assignments (adaptive: cell probability;
+    one-to-one: dual-softmax confidence); None keeps each model's own (official 0.5 / LoFTR 0.2)."""
+    return {} if t is None else {"inference_conf_threshold": t, "one_to_one_threshold": t}
+
+
+def _synthetic(models, pairs, overrides):
     import jax
 
     from adamatcher_jax.api import functional
@@ -75,7 +81,7 @@ def _synthetic(models, pairs):
 
     out = {}
     for name, weights in models.items():
-        apply, variables = functional(load_official(weights))
+        apply, variables = functional(load_official(weights, overrides=overrides))
         fn = jax.jit(apply)
         recs = []
         for i in range(len(pairs)):
@@ -88,7 +94,7 @@ def _synthetic(models, pairs):
     return out
 
 
-def _real(models, root: Path, resize: int):
+def _real(models, root: Path, resize: int, overrides):
     import cv2
 
     from adamatcher_jax.evaluation.readers import homography_index
@@ -98,7 +104,7 @@ def _real(models, root: Path, resize: int):
     pairs = homography_index(root)
     out = {}
     for name, weights in models.items():
-        matcher = AdaMatcherMatcher(weights, resize=resize, assignment=_assignment(weights))
+        matcher = AdaMatcherMatcher(weights, resize=resize, assignment=_assignment(weights), overrides=overrides)
         recs = []
         for p in pairs:
             h, w = cv2.imread(str(p.image0), cv2.IMREAD_GRAYSCALE).shape
@@ -180,7 +186,9 @@ def main(argv=None):
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--real", default=str(SHARED / "data"), help="shared/data root (real homography pairs); '' to skip")
     ap.add_argument("--resize", type=int, default=512, help="longest side of the real pairs")
-    ap.add_argument("--output", default=str(REPO / "benchmarks" / "results" / "paper_effect.json"))
+    ap.add_argument("--threshold", type=float, default=None, help="one proposal threshold for both assignments")
+    ap.add_argument("--tag", default="", help="suffix of the output names (e.g. one run per threshold)")
+    ap.add_argument("--output", default=None, help="JSON (default benchmarks/results/paper_effect[_TAG].json)")
     ap.add_argument("--plots", default=str(REPO / "docs"), help="folder of the plots")
     a = ap.parse_args(argv)
     from adamatcher_jax.evaluation.scale_pairs import ScaleBinnedPairs, ScaleSetConfig, summarize
@@ -190,9 +198,11 @@ def main(argv=None):
     runs = {n: r for n, r, _ in specs if r is not None}
     t0 = time.time()
     pairs = ScaleBinnedPairs(a.photos, ScaleSetConfig(size=a.size, per_bin=a.per_bin, seed=a.seed))
-    res = {"synthetic": _synthetic(models, pairs)}
+    over = _thresholds(a.threshold)
+    res = {"synthetic": _synthetic(models, pairs, over)}
     if a.real:
-        res["real"] = _real(models, Path(a.real), a.resize)
+        res["real"] = _real(models, Path(a.real), a.resize, over)
+    tag = f"_{a.tag}" if a.tag else ""
     plots = Path(a.plots)
     plots.mkdir(parents=True, exist_ok=True)
     summary = {}
@@ -200,21 +210,22 @@ def main(argv=None):
         rows = {n: summarize(recs) for n, recs in by_model.items()}
         summary[source] = rows
         print(f"\n## {source} pairs\n\n{_table(rows)}")
-        _plot(rows, plots / f"paper_effect_{source}.png", source)
+        _plot(rows, plots / f"paper_effect{tag}_{source}.png", source + (f" ({a.threshold=})" if a.threshold is not None else ""))
     hours = _training(runs, plots / "paper_effect_training.png") if runs else {}
     meta = {
         "models": {n: str(w) for n, w in models.items()},
         "step": a.step,
+        "threshold": a.threshold,
         "synthetic": {"photos": a.photos, "per_bin": a.per_bin, "seed": a.seed, "size": a.size},
         "real": {"root": a.real, "resize": a.resize},
         "training_wall_hours": hours,
         "eval_seconds": time.time() - t0,
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
-    out = Path(a.output)
+    out = Path(a.output or REPO / "benchmarks" / "results" / f"paper_effect{tag}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"meta": meta, "summary": summary, "pairs": res}, indent=1, default=float))
-    print(f"\ntraining wall hours: {hours}\nwrote {out} and {plots}/paper_effect_*.png")
+    print(f"\ntraining wall hours: {hours}\nwrote {out} and {plots}/paper_effect{tag}_*.png")
     return 0
 
 

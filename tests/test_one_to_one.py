@@ -152,7 +152,20 @@ def test_paper_effect_script_tables_both_models(tmp_path):
     logs.append({"step": 50, "val": {"precision@3px": 0.2}})
     (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in logs) + "\n")
     out = tmp_path / "pe.json"
-    argv = ["--model", f"adaptive={ada}", "--model", f"one_to_one={run}", "--per-bin", "1", "--size", "128", "--real", ""]
+    argv = [
+        "--model",
+        f"adaptive={ada}",
+        "--model",
+        f"one_to_one={run}",
+        "--per-bin",
+        "1",
+        "--size",
+        "128",
+        "--real",
+        "",
+        "--threshold",
+        "0.3",
+    ]
     assert mod.main(argv + ["--output", str(out), "--plots", str(tmp_path)]) == 0
     res = json.loads(out.read_text())
     for name in ("adaptive", "one_to_one"):
@@ -160,5 +173,6 @@ def test_paper_effect_script_tables_both_models(tmp_path):
         assert [r["bin"] for r in rows] == ["[1, 1.5)", "[1.5, 2.5)", "[2.5, 3.5)", "[3.5, 5]"] and all(r["pairs"] == 1 for r in rows)
         assert len(res["pairs"]["synthetic"][name]) == 4
     assert res["meta"]["training_wall_hours"]["one_to_one"] == pytest.approx(5 * 10 / 0.5 / 3600)
+    assert res["meta"]["threshold"] == 0.3
     for f in ("paper_effect_synthetic.png", "paper_effect_training.png"):
         assert (tmp_path / f).stat().st_size > 1000

@@ -63,13 +63,17 @@ class AdaMatcherMatcher:
         max_matches: int = 4096,
         assignment: str = "adaptive",
         compute_dtype: str = "float32",
+        overrides: dict | None = None,
     ):
+        """overrides: further model config fields (e.g. thresholds) on top of the saved config."""
         from ..config import AdaMatcherConfig
         from ..convert import load_official
         from ..matcher import Matcher
 
         model = load_official(
-            weights, AdaMatcherConfig(max_matches=max_matches, compute_dtype=compute_dtype), overrides={"assignment": assignment}
+            weights,
+            AdaMatcherConfig(max_matches=max_matches, compute_dtype=compute_dtype),
+            overrides={"assignment": assignment, **(overrides or {})},
         )
         self.weights = str(weights)
         self.resize, self.square, self.assignment = resize, square, assignment
