@@ -3,8 +3,8 @@
     python benchmarks/paper_effect.py --model adaptive=runs/pe_adaptive --model one_to_one=runs/pe_one_to_one \
         [--per-bin 16] [--seed 7] [--photos ../shared/data/homography] [--real ../shared/data] [--resize 512]
 
-Each --model is NAME=WEIGHTS (a model.npz, or a train.py run directory: its model.npz, or with
---step N its checkpoint N). Evaluates every model on
+Each --model is NAME=WEIGHTS (a model.npz, or a train.py run directory: its model.npz, with
+--step N its checkpoint N, or RUN@N for this model's checkpoint N). Evaluates every model on
 * synthetic pairs with controlled scale ratio from held-out photos (`ScaleBinnedPairs`; the
   default photos are the shared/data homography images, which no training config reads), bins
   [1, 1.5), [1.5, 2.5), [2.5, 3.5), [3.5, 5];
@@ -36,6 +36,9 @@ def _weights(spec: str, step: int | None):
     name, _, path = spec.partition("=")
     if not path:
         raise SystemExit(f"--model must be NAME=WEIGHTS, got {spec!r}")
+    if "@" in path:  # RUN@STEP: this model's own checkpoint
+        path, _, s = path.rpartition("@")
+        step = int(s)
     p = Path(path)
     run = p if p.is_dir() else None
     if run is not None and step is not None:

@@ -174,5 +174,9 @@ def test_paper_effect_script_tables_both_models(tmp_path):
         assert len(res["pairs"]["synthetic"][name]) == 4
     assert res["meta"]["training_wall_hours"]["one_to_one"] == pytest.approx(5 * 10 / 0.5 / 3600)
     assert res["meta"]["threshold"] == 0.3
+    # NAME=RUN@STEP picks a checkpoint of that run (this run has none)
+    assert mod._weights(f"x={ada}", None) == ("x", None, ada) and mod._weights(f"y={run}", None) == ("y", run, run / "model.npz")
+    with pytest.raises(FileNotFoundError, match="checkpoints/7"):
+        mod._weights(f"z={run}@7", None)
     for f in ("paper_effect_synthetic.png", "paper_effect_training.png"):
         assert (tmp_path / f).stat().st_size > 1000
