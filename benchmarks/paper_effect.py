@@ -198,7 +198,10 @@ def main(argv=None):
 
     specs = [_weights(m, a.step) for m in a.model]
     models = {n: w for n, _, w in specs}
-    runs = {n: r for n, r, _ in specs if r is not None}
+    runs = {}  # training curves: one per run directory (two checkpoints of one run share it)
+    for n, r, _ in specs:
+        if r is not None and r not in runs.values():
+            runs[n] = r
     t0 = time.time()
     pairs = ScaleBinnedPairs(a.photos, ScaleSetConfig(size=a.size, per_bin=a.per_bin, seed=a.seed))
     over = _thresholds(a.threshold)
