@@ -44,8 +44,7 @@ def _stage_functions(model):
     import jax.numpy as jnp
     from flax import nnx
 
-    from adamatcher_jax.matching import assignment, refinement
-    from adamatcher_jax.nn.fine import FinePair
+    from adamatcher_jax.matching import assignment
     from adamatcher_jax.nn.model import assemble_matches
     from adamatcher_jax.types import Intermediates
 
@@ -69,17 +68,7 @@ def _stage_functions(model):
         return c, slots, num
 
     def fine(state, feats, inter, c, slots, num, w0: int, w1: int):
-        m = nnx.merge(graphdef, state)
-        return m.fine_module.refine(
-            FinePair(feats.f2_0, feats.f2_1, inter.y0, inter.y1, w0, w1),
-            slots.cell0,
-            slots.cell1,
-            c.direction,
-            refinement.refine_scale(c.scale, cfg),
-            jnp.minimum(num, slots.valid.shape[0]),
-            canvas_sizes=refinement.refine_canvases(cfg),
-            chunk=cfg.fine_chunk,
-        )
+        return nnx.merge(graphdef, state).refine_slots(feats, inter, c, slots, num, (w0, w1))
 
     def assembly(state, feats, inter, c, slots, fine_out, num, w0: int, w1: int):
         one = jnp.ones((2,), jnp.float32)

@@ -69,6 +69,23 @@ class AdaMatcher(nnx.Module):
         x1 = (f8_1 + sine_position_table(h1, w1, c)).reshape(h1 * w1, c)
         return self.feature_interaction(x0, x1, (h0, w0), (h1, w1), mask0_d8.reshape(-1), mask1_d8.reshape(-1), key)
 
+    def refine_slots(self, feats, inter, coarse, slots, num, widths, *, differentiable=False, batch_axis=None):
+        """The fine stage at inference: refine the selected slots (the first min(num, K) valid) in
+        the window of the estimated scale (or the fixed one without scale alignment)."""
+        cfg = self.cfg
+        return self.fine_module.refine(
+            FinePair(feats.f2_0, feats.f2_1, inter.y0, inter.y1, *widths),
+            slots.cell0,
+            slots.cell1,
+            coarse.direction,
+            refinement.refine_scale(coarse.scale, cfg),
+            jnp.minimum(num, slots.valid.shape[0]),
+            canvas_sizes=refinement.refine_canvases(cfg),
+            chunk=cfg.fine_chunk,
+            differentiable=differentiable,
+            batch_axis=batch_axis,
+        )
+
     # ---------------------------------------------------------------- forward
     def __call__(
         self,
@@ -119,18 +136,7 @@ class AdaMatcher(nnx.Module):
         coarse = assignment.coarse_assignment(inter.y0, inter.y1, inter.cas0, inter.cas1, m0_d8, m1_d8, m0_l0, m1_l0, cfg)
         slots, num = assignment.select_slots(coarse.proposals, cfg.max_matches)
         w0, w1 = W0 // 8, W1 // 8
-        fine = self.fine_module.refine(
-            FinePair(feats.f2_0, feats.f2_1, inter.y0, inter.y1, w0, w1),
-            slots.cell0,
-            slots.cell1,
-            coarse.direction,
-            refinement.refine_scale(coarse.scale, cfg),
-            jnp.minimum(num, slots.valid.shape[0]),
-            canvas_sizes=refinement.refine_canvases(cfg),
-            chunk=cfg.fine_chunk,
-            differentiable=differentiable,
-            batch_axis=batch_axis,
-        )
+        fine = self.refine_slots(feats, inter, coarse, slots, num, (w0, w1), differentiable=differentiable, batch_axis=batch_axis)
         stages = Intermediates(feats, inter, coarse, slots, fine)
         matches = assemble_matches(stages, num, (w0, w1), (scale0, scale1), cfg.max_matches)
         if return_intermediates:
