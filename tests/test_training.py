@@ -161,3 +161,6 @@ def test_homography_validation_of_the_bundled_model():
     assert set(v) == {"precision@3px", "homography_acc@3px", "homography_acc@5px", "matches"}
     assert v["matches"] > 5 and 0.15 < v["precision@3px"] <= 1.0
     assert 0.0 <= v["homography_acc@3px"] <= v["homography_acc@5px"] <= 1.0
+    # train.val_threshold: the validation matches at the given proposal threshold
+    strict = validate(gd, type("S", (), {"params": params, "rest": rest}), pairs, threshold=0.8)
+    assert strict["matches"] < v["matches"]

@@ -9,6 +9,7 @@ state, config.json), `metrics.jsonl` (one JSON object per logged step and per va
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -85,16 +86,19 @@ def build_data(cfg: RunConfig, *, validation: bool = False):
     return SyntheticPairs(list_images(d.images), syn, seed=d.seed)
 
 
-def validate(graphdef, state, pairs, max_matches: int = 512) -> dict:
+def validate(graphdef, state, pairs, max_matches: int = 512, threshold: float | None = None) -> dict:
     """Eval-mode matching on held-out pairs and #matches. Homography pairs: match precision
     (reprojection < 3 px under the true homography) and corner accuracy at 3 / 5 px (RANSAC 3 px).
     Depth + pose pairs: precision (squared symmetric epipolar distance < 1e-4, official) and
-    the pose AUC@5/10/20 (LoFTR protocol)."""
+    the pose AUC@5/10/20 (LoFTR protocol). threshold: the proposal threshold to match at
+    (None: the model's own `inference_conf_threshold`)."""
     from ..api import functional
     from ..evaluation import metrics
 
     model = nnx.merge(graphdef, state.params, state.rest)
     model.eval()
+    if threshold is not None:
+        model.cfg = dataclasses.replace(model.cfg, inference_conf_threshold=float(threshold))
     apply, variables = functional(model)
     fn = jax.jit(apply)
     precs, errs, nums = [], [], []
@@ -229,7 +233,7 @@ def train(cfg: RunConfig, out_dir, *, log=print, progress: bool = True, stop_aft
             if step % t.ckpt_every == 0 or step == end:
                 ck.save(step, host_state(), it.get_state(), cfg.to_dict())  # every process takes part; arrays are written once
             if val_pairs is not None and main and (step % t.val_every == 0 or step == t.steps):
-                v = validate(graphdef, host_state(), val_pairs)
+                v = validate(graphdef, host_state(), val_pairs, threshold=t.val_threshold)
                 mf.write(json.dumps({"step": step, "val": v, "time": time.time()}) + "\n")
                 mf.flush()
                 if tb:

@@ -103,6 +103,7 @@ class TrainSection:
     ckpt_every: int = 100
     keep: int = 3  # checkpoints kept
     val_every: int = 200  # 0: no validation
+    val_threshold: float | None = None  # proposal threshold of the validation (None: the model's own)
     seed: int = 0
     precision: str = "highest"  # jax.default_matmul_precision of the step
     remat: bool = False
