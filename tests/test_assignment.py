@@ -78,7 +78,7 @@ def test_mutual_nearest_and_slot_selection():
     sim[0, 1] = sim[1, 0] = 5.0  # 0 <-> 1 and 1 <-> 0 mutual
     sim[2, 0] = 4.0  # 2 -> 0, but 0's best is 1: not mutual
     sc = assign.CoarseScores(
-        jnp.asarray(sim), jnp.asarray(np.exp(sim) / np.exp(sim).sum(0)), jnp.asarray((np.exp(sim) / np.exp(sim).sum(1, keepdims=True)).T)
+        jnp.asarray(sim), jnp.asarray(np.exp(sim) / np.exp(sim).sum(0)), jnp.asarray(np.exp(sim) / np.exp(sim).sum(1, keepdims=True))
     )
     props = assign.mutual_nearest_proposals(sc, jnp.ones(3, bool), jnp.ones(3, bool), 0.1, 4)
     np.testing.assert_array_equal(np.asarray(props.valid), [True, True, False, False])
@@ -103,3 +103,26 @@ def test_coarse_assignment_of_identical_images_is_the_identity():
     v = np.asarray(r.proposals.valid)
     assert v.sum() == h * w
     np.testing.assert_array_equal(np.asarray(r.proposals.cell0)[v], np.asarray(r.proposals.cell1)[v])
+
+
+def test_fast_forms_of_argmax_patch_sums_and_transposed_proposals():
+    """The [L, L] reductions the coarse stage runs in XLA-CPU-friendly forms give the plain ones'
+    results: first_argmax == jnp.argmax (lowest index among ties) on both axes, patch sums of the
+    transposed layout == those of the transpose, dense proposals from p.T == those from p."""
+    rng = np.random.default_rng(3)
+    x = rng.integers(0, 4, size=(48, 64)).astype(np.float32)  # many ties
+    for axis in (0, 1):
+        np.testing.assert_array_equal(np.asarray(assign.first_argmax(jnp.asarray(x), axis)), np.argmax(x, axis))
+    h, w = 8, 12
+    p = rng.dirichlet(np.ones(h * w) * 0.05, size=40).T.astype(np.float32)  # [L_rows = 96, 40], columns sum to 1
+    a = np.asarray(assign.patch_probabilities(jnp.asarray(p), (h, w)))
+    np.testing.assert_allclose(np.asarray(assign.patch_probabilities_t(jnp.asarray(p.T), (h, w))), a, rtol=1e-6, atol=1e-7)
+    ref = p.reshape(h // 4, 4, w // 4, 4, 40).transpose(0, 2, 1, 3, 4).reshape(-1, 16, 40).sum(1)
+    np.testing.assert_allclose(a, np.minimum(ref, 1 - 1e-6), rtol=1e-6)
+    cov = jnp.asarray(rng.uniform(size=h * w) > 0.2)
+    cm = jnp.asarray(rng.uniform(size=40) > 0.1)
+    plain = assign.dense_proposals(jnp.asarray(p), cov, cm, 5, 0.3)
+    trans = assign.dense_proposals(jnp.asarray(p.T), cov, cm, 5, 0.3, transposed=True)
+    assert int(np.asarray(plain[2]).sum()) > 5
+    for u, v in zip(plain, trans, strict=True):
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(v))

@@ -29,12 +29,18 @@ class CoarseScores(NamedTuple):
 
     sim [L0, L1]: similarity logits.
     p1 [L0, L1]: softmax over image-0 cells (axis 0) -- per image-1 cell, where it lies in image 0.
-    p0 [L1, L0]: softmax over image-1 cells, transposed -- per image-0 cell, where it lies in image 1.
+    p0t [L0, L1]: softmax over image-1 cells (axis 1) -- per image-0 cell, where it lies in image 1.
+    `p0` [L1, L0] is p0t transposed (the official layout), made only where it is read: XLA CPU
+    pays a full pass over [L, L] for the transpose, and most readers take p0t as it is.
     """
 
     sim: jax.Array
     p1: jax.Array
-    p0: jax.Array
+    p0t: jax.Array
+
+    @property
+    def p0(self) -> jax.Array:
+        return self.p0t.T
 
 
 class Proposals(NamedTuple):
@@ -90,8 +96,8 @@ def coarse_scores(y0, y1, temperature: float) -> CoarseScores:
     norm = jnp.float32(c**0.5)
     sim = jnp.einsum("ic,jc->ij", y0 / norm, y1 / norm) * jnp.float32(1.0 / temperature)
     p1 = jax.nn.softmax(sim, axis=0)
-    p0 = jax.nn.softmax(sim, axis=1).T
-    return CoarseScores(sim, p1, p0)
+    p0t = jax.nn.softmax(sim, axis=1)
+    return CoarseScores(sim, p1, p0t)
 
 
 def to_patches(x, hw):
@@ -121,8 +127,21 @@ def covisible_patches(cas, mask_l0, cas_threshold: float, fraction_threshold: fl
 
 
 def patch_probabilities(p, hw_rows):
-    """A[k, j] = min(sum over the 16 sub-cells of patch k of p[cell, j], 1 - 1e-6); p is [L_rows, L_cols]."""
-    return jnp.minimum(to_patches(p, hw_rows).sum(axis=1), 1.0 - 1e-6)
+    """A[k, j] = min(sum over the 16 sub-cells of patch k of p[cell, j], 1 - 1e-6); p is [L_rows, L_cols].
+
+    Summed over the sub-cell axes of p reshaped in place ([h/4, 4, w/4, 4, L_cols]): the same sums
+    as `to_patches(p).sum(1)`, without the copy that regrouping the sub-cells would make."""
+    h, w = hw_rows
+    a = p.reshape(h // PATCH, PATCH, w // PATCH, PATCH, p.shape[1]).sum(axis=(1, 3))
+    return jnp.minimum(a.reshape(-1, p.shape[1]), 1.0 - 1e-6)
+
+
+def patch_probabilities_t(pt, hw_rows):
+    """`patch_probabilities(pt.T, hw_rows)` [K, L_cols] from pt [L_cols, L_rows] without the
+    transpose of the [L, L] matrix (only the small result is transposed)."""
+    h, w = hw_rows
+    a = pt.reshape(pt.shape[0], h // PATCH, PATCH, w // PATCH, PATCH).sum(axis=(2, 4))
+    return jnp.minimum(a.reshape(pt.shape[0], -1), 1.0 - 1e-6).T
 
 
 def overlap_score(patch_prob, covis_rows, col_mask, threshold: float):
@@ -143,21 +162,41 @@ def direction_and_scale(s0, s1, max_scale: float):
     return d1.astype(jnp.int32), scale.astype(jnp.float32)
 
 
-def dense_proposals(p, row_covis_cells, col_mask, k: int, threshold: float):
+def first_argmax(x, axis: int):
+    """`jnp.argmax(x, axis)` (lowest index among equal maxima) in the form XLA CPU runs fast on
+    [L, L] matrices: its variadic (value, index) reduction is 3-4x slower than a max reduction
+    followed by a min over the indices of the maxima (axis 0), or than top-1 (axis -1: top_k keeps
+    the lower index first among equal values). Not for NaN inputs."""
+    if axis in (-1, x.ndim - 1):
+        return jax.lax.top_k(x, 1)[1][..., 0].astype(jnp.int32)
+    m = jnp.max(x, axis=axis, keepdims=True)
+    idx = jax.lax.broadcasted_iota(jnp.int32, x.shape, axis)
+    return jnp.min(jnp.where(x == m, idx, x.shape[axis]), axis=axis).astype(jnp.int32)
+
+
+def dense_proposals(p, row_covis_cells, col_mask, k: int, threshold: float, *, transposed: bool = False):
     """Many-to-one proposals of one direction in dense per-column form.
 
-    p [Lr, Lc]: probabilities whose columns are the query cells (P1 for direction 1).
+    p [Lr, Lc]: probabilities whose columns are the query cells (P1 for direction 1), or with
+    transposed=True the same matrix given as p.T [Lc, Lr] (P0 as `CoarseScores.p0t`).
     row_covis_cells [Lr] bool: row cell lies in a co-visible patch; col_mask [Lc] bool.
     Returns (partner [Lc] int32 row index, score [Lc], valid [Lc] bool): column j is matched to row
     partner[j] iff p[partner, j] > threshold and j is among the k largest entries of that row.
     """
-    pm = p * col_mask[None, :].astype(p.dtype)
-    vals, inds = jax.lax.top_k(jax.lax.stop_gradient(pm), k)  # [Lr, k]
+    sg = jax.lax.stop_gradient
+    if transposed:
+        pmt = p * col_mask[:, None].astype(p.dtype)  # [Lc, Lr]
+        vals, inds = jax.lax.top_k(sg(pmt).T, k)  # [Lr, k]
+        partner = first_argmax(sg(pmt), axis=1)
+        score = jnp.take_along_axis(pmt, partner[:, None], axis=1)[:, 0]
+    else:
+        pm = p * col_mask[None, :].astype(p.dtype)
+        vals, inds = jax.lax.top_k(sg(pm), k)  # [Lr, k]
+        partner = first_argmax(sg(pm), axis=0)
+        score = jnp.take_along_axis(pm, partner[None, :], axis=0)[0]
     keep = (vals > threshold) & row_covis_cells[:, None]
-    lc = p.shape[1]
+    lc = col_mask.shape[0]
     in_topk = jnp.zeros((lc,), jnp.int32).at[inds.reshape(-1)].max(keep.reshape(-1).astype(jnp.int32))
-    partner = jnp.argmax(jax.lax.stop_gradient(pm), axis=0).astype(jnp.int32)
-    score = jnp.take_along_axis(pm, partner[None, :], axis=0)[0]
     valid = (in_topk > 0) & (score > threshold)
     return partner, score, valid
 
@@ -180,7 +219,7 @@ def coarse_stage(y0, y1, cas0, cas1, mask0_d8, mask1_d8, mask0_l0, mask1_l0, cfg
     m0 = mask0_d8.reshape(-1)
     m1 = mask1_d8.reshape(-1)
     a1 = patch_probabilities(jax.lax.stop_gradient(scores.p1), hw0)  # [K0, L1]
-    a0 = patch_probabilities(jax.lax.stop_gradient(scores.p0), hw1)  # [K1, L0]
+    a0 = patch_probabilities_t(jax.lax.stop_gradient(scores.p0t), hw1)  # [K1, L0]
     s1 = overlap_score(a1, patches0.reshape(-1), m1, cfg.conf_threshold)
     s0 = overlap_score(a0, patches1.reshape(-1), m0, cfg.conf_threshold)
     direction, scale = direction_and_scale(s0, s1, cfg.max_scale)
@@ -213,7 +252,7 @@ def coarse_assignment(y0, y1, cas0, cas1, mask0_d8, mask1_d8, mask0_l0, mask1_l0
         return Proposals(_pad(partner, lq), _pad(cell1, lq), _pad(score, lq), _pad(valid, lq, False))
 
     def dir0():  # query = image-0 cell i, partner = image-1 cell
-        partner, score, valid = dense_proposals(st.scores.p0, row_cov1, m0, k, thr)
+        partner, score, valid = dense_proposals(st.scores.p0t, row_cov1, m0, k, thr, transposed=True)
         cell0 = jnp.arange(l0, dtype=jnp.int32)
         return Proposals(_pad(cell0, lq), _pad(partner, lq), _pad(score, lq), _pad(valid, lq, False))
 
@@ -224,9 +263,9 @@ def coarse_assignment(y0, y1, cas0, cas1, mask0_d8, mask1_d8, mask0_l0, mask1_l0
 def mutual_nearest_proposals(scores: CoarseScores, mask0, mask1, threshold: float, lq: int) -> Proposals:
     """LoFTR-style one-to-one assignment: conf = P1 * P0^T (dual softmax), mutual nearest
     neighbours above threshold; one slot per image-0 cell (direction 0)."""
-    conf = jax.lax.stop_gradient(scores.p1 * scores.p0.T) * (mask0[:, None] & mask1[None, :]).astype(scores.p1.dtype)
-    j = jnp.argmax(conf, axis=1).astype(jnp.int32)
-    i_back = jnp.argmax(conf, axis=0)
+    conf = jax.lax.stop_gradient(scores.p1 * scores.p0t) * (mask0[:, None] & mask1[None, :]).astype(scores.p1.dtype)
+    j = first_argmax(conf, axis=1)
+    i_back = first_argmax(conf, axis=0)
     score = jnp.take_along_axis(conf, j[:, None], axis=1)[:, 0]
     l0 = conf.shape[0]
     valid = (score > threshold) & (i_back[j] == jnp.arange(l0))
