@@ -3,6 +3,7 @@ check them against the official model where ../shared is present)."""
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from adamatcher_jax.config import tiny
 from adamatcher_jax.matching import assignment as assign
@@ -126,3 +127,34 @@ def test_fast_forms_of_argmax_patch_sums_and_transposed_proposals():
     assert int(np.asarray(plain[2]).sum()) > 5
     for u, v in zip(plain, trans, strict=True):
         np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+
+
+@pytest.mark.parametrize("threshold", [0.5, 0.7, 0.3])
+def test_dense_proposals_follow_the_official_rule(threshold):
+    """(i, j) is proposed iff P[i, j] > threshold, row i is co-visible and j is among the 5 largest
+    entries of row i (spec 8.4), checked against a direct numpy reading of the rule on peaky
+    column-stochastic matrices; at >= 0.5 (partner read off the top-k lists) and below 0.5
+    (partner = the column's argmax), in both layouts."""
+    rng = np.random.default_rng(int(threshold * 10))
+    lr, lc, k = 64, 48, 5
+    p = rng.dirichlet(np.full(lr, 0.03), size=lc).T.astype(np.float32)  # columns sum to one
+    cov = rng.uniform(size=lr) > 0.2
+    cm = rng.uniform(size=lc) > 0.1
+    pm = p * cm[None, :]
+    top = np.argsort(-pm, axis=1, kind="stable")[:, :k]
+    want = np.zeros(lc, bool)
+    partner_want = np.argmax(pm, axis=0)
+    for i in np.flatnonzero(cov):
+        for j in top[i]:
+            if pm[i, j] > threshold:
+                want[j] = True
+                if threshold >= 0.5:
+                    assert partner_want[j] == i
+    for transposed in (False, True):
+        arg = jnp.asarray(p.T if transposed else p)
+        partner, score, valid = assign.dense_proposals(arg, jnp.asarray(cov), jnp.asarray(cm), k, threshold, transposed=transposed)
+        valid = np.asarray(valid)
+        np.testing.assert_array_equal(valid, want & (pm.max(0) > threshold))
+        assert valid.sum() >= 5
+        np.testing.assert_array_equal(np.asarray(partner)[valid], partner_want[valid])
+        np.testing.assert_array_equal(np.asarray(score)[valid], pm[partner_want[valid], np.flatnonzero(valid)])

@@ -182,23 +182,45 @@ def dense_proposals(p, row_covis_cells, col_mask, k: int, threshold: float, *, t
     row_covis_cells [Lr] bool: row cell lies in a co-visible patch; col_mask [Lc] bool.
     Returns (partner [Lc] int32 row index, score [Lc], valid [Lc] bool): column j is matched to row
     partner[j] iff p[partner, j] > threshold and j is among the k largest entries of that row.
+
+    A column of p sums to one, so with threshold >= 0.5 (official: 0.5) at most one row of it
+    exceeds the threshold, and the partner is read off the rows' top-k lists (a scatter; invalid
+    columns get partner 0) instead of an argmax pass over [Lr, Lc]. Below 0.5 several rows may
+    qualify: the partner is then the column's argmax (one slot per query cell; the official code
+    would propose every qualifying pair).
     """
     sg = jax.lax.stop_gradient
+    lc = col_mask.shape[0]
     if transposed:
-        pmt = p * col_mask[:, None].astype(p.dtype)  # [Lc, Lr]
-        vals, inds = jax.lax.top_k(sg(pmt).T, k)  # [Lr, k]
-        partner = first_argmax(sg(pmt), axis=1)
-        score = jnp.take_along_axis(pmt, partner[:, None], axis=1)[:, 0]
+        pm = p * col_mask[:, None].astype(p.dtype)  # [Lc, Lr]
+        vals, inds = jax.lax.top_k(sg(pm).T, k)  # [Lr, k]
+
+        def at(rows):
+            return jnp.take_along_axis(pm, rows[:, None], axis=1)[:, 0]
+
+        def argmax():
+            return first_argmax(sg(pm), axis=1)
     else:
         pm = p * col_mask[None, :].astype(p.dtype)
         vals, inds = jax.lax.top_k(sg(pm), k)  # [Lr, k]
-        partner = first_argmax(sg(pm), axis=0)
-        score = jnp.take_along_axis(pm, partner[None, :], axis=0)[0]
+
+        def at(rows):
+            return jnp.take_along_axis(pm, rows[None, :], axis=0)[0]
+
+        def argmax():
+            return first_argmax(sg(pm), axis=0)
+
     keep = (vals > threshold) & row_covis_cells[:, None]
-    lc = col_mask.shape[0]
+    if threshold >= 0.5:
+        rows = jax.lax.broadcasted_iota(jnp.int32, keep.shape, 0)
+        found = jnp.full((lc,), -1, jnp.int32).at[inds.reshape(-1)].max(jnp.where(keep, rows, -1).reshape(-1))
+        partner = jnp.maximum(found, 0)
+        score = at(partner)
+        return partner, score, (found >= 0) & (score > threshold)
     in_topk = jnp.zeros((lc,), jnp.int32).at[inds.reshape(-1)].max(keep.reshape(-1).astype(jnp.int32))
-    valid = (in_topk > 0) & (score > threshold)
-    return partner, score, valid
+    partner = argmax()
+    score = at(partner)
+    return partner, score, (in_topk > 0) & (score > threshold)
 
 
 def _pad(x, n, value=0):
