@@ -94,3 +94,33 @@ def test_gather_windows_zero_padding():
     assert w0[2, 2] == f2[0, 0, 0]
     w5 = win[1, :, 0].reshape(5, 5)  # cell (x=2, y=1): centre at 1/2-pixel (8, 4)
     assert w5[2, 2] == f2[4, 8, 0]
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_pointwise_conv_equals_the_convolution(stride):
+    """1x1 convolutions run as a matmul (`layers.pointwise_conv`): same values and gradients as
+    lax.conv_general_dilated, odd sizes and stride 2 included; other kernels are passed through."""
+    from jax import lax
+
+    from adamatcher_jax.nn.layers import pointwise_conv
+
+    rng = np.random.default_rng(stride)
+    x = jnp.asarray(rng.normal(size=(2, 9, 13, 6)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(1, 1, 6, 5)), jnp.float32)
+    dn = lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
+    args = ((stride, stride), ((0, 0), (0, 0)))
+
+    def f(conv):
+        return lambda x, w: jnp.sum(jnp.sin(conv(x, w, *args, dimension_numbers=dn, precision="highest")))
+
+    ref = lax.conv_general_dilated(x, w, *args, dimension_numbers=dn, precision="highest")
+    out = pointwise_conv(x, w, *args, dimension_numbers=dn, precision="highest")
+    assert out.shape == ref.shape == (2, -(-9 // stride), -(-13 // stride), 5)
+    np.testing.assert_allclose(out, ref, rtol=1e-6, atol=1e-6)
+    for a, b in zip(jax.grad(f(pointwise_conv), (0, 1))(x, w), jax.grad(f(lax.conv_general_dilated), (0, 1))(x, w), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    w3 = jnp.asarray(rng.normal(size=(3, 3, 6, 5)), jnp.float32)
+    pad = ((stride, stride), ((1, 1), (1, 1)))
+    np.testing.assert_array_equal(
+        pointwise_conv(x, w3, *pad, dimension_numbers=dn), lax.conv_general_dilated(x, w3, *pad, dimension_numbers=dn)
+    )

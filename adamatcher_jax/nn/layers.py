@@ -12,6 +12,7 @@ import contextvars
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from jax import lax
 
 # Compute dtype of the layers built inside `compute_dtype(...)` (None: float32 everywhere, the
 # parity path). Parameters and BatchNorm statistics stay float32 either way (flax `param_dtype`);
@@ -30,9 +31,48 @@ def compute_dtype(dtype):
 
 
 def conv(cin: int, cout: int, k: int, stride: int = 1, *, bias: bool = False, rngs: nnx.Rngs) -> nnx.Conv:
-    """PyTorch-style Conv2d (symmetric zero padding k//2) on NHWC tensors."""
+    """PyTorch-style Conv2d (symmetric zero padding k//2) on NHWC tensors; 1x1 convolutions run
+    as matmuls (`pointwise_conv`)."""
     p = k // 2
-    return nnx.Conv(cin, cout, (k, k), strides=stride, padding=((p, p), (p, p)), use_bias=bias, dtype=_COMPUTE.get(), rngs=rngs)
+    kw = {"conv_general_dilated": pointwise_conv} if k == 1 else {}
+    return nnx.Conv(cin, cout, (k, k), strides=stride, padding=((p, p), (p, p)), use_bias=bias, dtype=_COMPUTE.get(), rngs=rngs, **kw)
+
+
+def pointwise_conv(
+    lhs,
+    rhs,
+    window_strides,
+    padding,
+    lhs_dilation=None,
+    rhs_dilation=None,
+    dimension_numbers=None,
+    feature_group_count=1,
+    precision=None,
+    preferred_element_type=None,
+    **kw,
+):
+    """`lax.conv_general_dilated` of a 1x1 kernel (NHWC x HWIO, no padding or dilation) as a
+    strided slice and one matmul. Same values as XLA CPU's convolution (bitwise in our tests),
+    1.3x faster forward and 2-2.4x faster reverse pass on this CPU (docs/NOTES.md); other
+    cases go to the convolution."""
+    unit = all(d in (None, 1) or tuple(d) == (1, 1) for d in (lhs_dilation, rhs_dilation))
+    no_pad = not isinstance(padding, str) and all(tuple(q) == (0, 0) for q in padding)
+    if rhs.shape[:2] != (1, 1) or lhs.ndim != 4 or feature_group_count != 1 or not unit or not no_pad or kw.get("out_sharding") is not None:
+        return lax.conv_general_dilated(
+            lhs,
+            rhs,
+            window_strides,
+            padding,
+            lhs_dilation,
+            rhs_dilation,
+            dimension_numbers,
+            feature_group_count,
+            precision=precision,
+            preferred_element_type=preferred_element_type,
+        )
+    sy, sx = window_strides
+    x = lhs[:, ::sy, ::sx] if (sy, sx) != (1, 1) else lhs
+    return lax.dot_general(x, rhs[0, 0], (((3,), (0,)), ((), ())), precision=precision, preferred_element_type=preferred_element_type)
 
 
 def linear(cin: int, cout: int, *, bias: bool = False, rngs: nnx.Rngs) -> nnx.Linear:
