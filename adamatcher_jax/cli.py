@@ -366,7 +366,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--subset", default="all", choices=["all", "i", "v"], help="HPatches subset")
     common(e)
     e.add_argument("--sift", action="store_true", help="evaluate the OpenCV SIFT baseline instead of the model")
-    e.add_argument("--assignment", default="adaptive", choices=["adaptive", "one_to_one"], help="coarse assignment (ablation)")
+    e.add_argument(
+        "--assignment", default=None, choices=["adaptive", "one_to_one"], help="coarse assignment (ablation; default: the weights' own)"
+    )
     e.add_argument("--ransac-runs", type=_positive("--ransac-runs"), default=1, help="average the pose error over this many RANSAC runs")
     e.add_argument("--out", help="output directory (default eval/<benchmark>_<method>)")
     e.add_argument("--overwrite", action="store_true", help="recompute and replace results of other settings")

@@ -107,7 +107,7 @@ def _real(models, root: Path, resize: int, overrides):
     pairs = homography_index(root)
     out = {}
     for name, weights in models.items():
-        matcher = AdaMatcherMatcher(weights, resize=resize, assignment=_assignment(weights), overrides=overrides)
+        matcher = AdaMatcherMatcher(weights, resize=resize, overrides=overrides)
         recs = []
         for p in pairs:
             h, w = cv2.imread(str(p.image0), cv2.IMREAD_GRAYSCALE).shape
@@ -117,15 +117,6 @@ def _real(models, root: Path, resize: int, overrides):
             recs.append({"pair": p.id, "bin": b, "ratio": ratio, **pair_metrics(k0, k1, p.H_0to1, (h, w))})
         out[name] = recs
     return out
-
-
-def _assignment(weights) -> str:
-    from adamatcher_jax.convert import CONFIG_KEY
-
-    with np.load(weights) as z:
-        if CONFIG_KEY in z:
-            return json.loads(str(z[CONFIG_KEY])).get("assignment", "adaptive")
-    return "adaptive"
 
 
 def _table(rows_by_model: dict) -> str:

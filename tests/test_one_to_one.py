@@ -180,3 +180,9 @@ def test_paper_effect_script_tables_both_models(tmp_path):
         mod._weights(f"z={run}@7", None)
     for f in ("paper_effect_synthetic.png", "paper_effect_training.png"):
         assert (tmp_path / f).stat().st_size > 1000
+    # the evaluation matcher keeps the saved assignment unless told otherwise
+    from adamatcher_jax.evaluation.runner import AdaMatcherMatcher
+
+    assert AdaMatcherMatcher(run / "model.npz", resize=128).settings["assignment"] == "one_to_one"
+    assert AdaMatcherMatcher(run / "model.npz", resize=128, assignment="adaptive").cfg.assignment == "adaptive"
+    assert AdaMatcherMatcher(ada, resize=128).settings["assignment"] == "adaptive"

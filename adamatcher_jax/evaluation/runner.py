@@ -61,11 +61,13 @@ class AdaMatcherMatcher:
         resize: int | None = 832,
         square: bool = True,
         max_matches: int = 4096,
-        assignment: str = "adaptive",
+        assignment: str | None = None,
         compute_dtype: str = "float32",
         overrides: dict | None = None,
     ):
-        """overrides: further model config fields (e.g. thresholds) on top of the saved config."""
+        """assignment: "adaptive" / "one_to_one" (None: the saved config's, adaptive for official
+        checkpoints); overrides: further model config fields (e.g. thresholds) on top of the saved
+        config."""
         from ..config import AdaMatcherConfig
         from ..convert import load_official
         from ..matcher import Matcher
@@ -73,10 +75,10 @@ class AdaMatcherMatcher:
         model = load_official(
             weights,
             AdaMatcherConfig(max_matches=max_matches, compute_dtype=compute_dtype),
-            overrides={"assignment": assignment, **(overrides or {})},
+            overrides={**({} if assignment is None else {"assignment": assignment}), **(overrides or {})},
         )
         self.weights = str(weights)
-        self.resize, self.square, self.assignment = resize, square, assignment
+        self.resize, self.square, self.assignment = resize, square, model.cfg.assignment
         self.cfg = model.cfg
         self.matcher = Matcher(model)
 
