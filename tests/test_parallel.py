@@ -22,6 +22,7 @@ pytestmark = pytest.mark.slow
 TWO_DEVICES = "--xla_force_host_platform_device_count=2"
 
 COMMON = """
+# 224x224: the smallest pairs training accepts (fastest compile and step)
 import json, sys
 import jax, numpy as np, optax
 from flax import nnx
@@ -30,7 +31,7 @@ from adamatcher_jax import AdaMatcher, tiny
 from adamatcher_jax.training.data import SyntheticPairs, SyntheticConfig, batches, list_images
 from adamatcher_jax.training.step import compiled_step, data_mesh, init_state, pmap_batch, pmap_replicate, replicate, shard_batch
 assert jax.device_count() == 2
-batch = next(batches(SyntheticPairs(list_images({images!r}), SyntheticConfig(size=256), seed=0), 2, num_threads=1))
+batch = next(batches(SyntheticPairs(list_images({images!r}), SyntheticConfig(size=224), seed=0), 2, num_threads=1))
 tx = optax.sgd(1.0)  # linear update: new params = params - grad, so parameters compare gradients
 gd, state = init_state(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), tx)
 p0 = [np.asarray(x) for x in jax.tree.leaves(state.params)]
