@@ -191,24 +191,12 @@ def dense_proposals(p, row_covis_cells, col_mask, k: int, threshold: float, *, t
     """
     sg = jax.lax.stop_gradient
     lc = col_mask.shape[0]
-    if transposed:
-        pm = p * col_mask[:, None].astype(p.dtype)  # [Lc, Lr]
-        vals, inds = jax.lax.top_k(sg(pm).T, k)  # [Lr, k]
+    red = 1 if transposed else 0  # the axis over the row cells (the partners)
+    pm = p * jnp.expand_dims(col_mask, red).astype(p.dtype)
+    vals, inds = jax.lax.top_k(sg(pm).T if transposed else sg(pm), k)  # [Lr, k]
 
-        def at(rows):
-            return jnp.take_along_axis(pm, rows[:, None], axis=1)[:, 0]
-
-        def argmax():
-            return first_argmax(sg(pm), axis=1)
-    else:
-        pm = p * col_mask[None, :].astype(p.dtype)
-        vals, inds = jax.lax.top_k(sg(pm), k)  # [Lr, k]
-
-        def at(rows):
-            return jnp.take_along_axis(pm, rows[None, :], axis=0)[0]
-
-        def argmax():
-            return first_argmax(sg(pm), axis=0)
+    def at(rows):
+        return jnp.take_along_axis(pm, jnp.expand_dims(rows, red), axis=red).squeeze(red)
 
     keep = (vals > threshold) & row_covis_cells[:, None]
     if threshold >= 0.5:
@@ -218,7 +206,7 @@ def dense_proposals(p, row_covis_cells, col_mask, k: int, threshold: float, *, t
         score = at(partner)
         return partner, score, (found >= 0) & (score > threshold)
     in_topk = jnp.zeros((lc,), jnp.int32).at[inds.reshape(-1)].max(keep.reshape(-1).astype(jnp.int32))
-    partner = argmax()
+    partner = first_argmax(sg(pm), axis=red)
     score = at(partner)
     return partner, score, (in_topk > 0) & (score > threshold)
 
