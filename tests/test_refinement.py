@@ -124,3 +124,51 @@ def test_pointwise_conv_equals_the_convolution(stride):
     np.testing.assert_array_equal(
         pointwise_conv(x, w3, *pad, dimension_numbers=dn), lax.conv_general_dilated(x, w3, *pad, dimension_numbers=dn)
     )
+
+
+def _group_norm_reference(x, scale, bias, groups, mask, eps=1e-5):
+    """torch.nn.GroupNorm's two-pass statistics in float64, restricted to the mask's positions."""
+    x = np.asarray(x, np.float64)
+    k, h, w, c = x.shape
+    g = x.reshape(k, h * w, groups, c // groups)
+    sel = np.asarray(mask).reshape(h * w)
+    mean = g[:, sel].mean(axis=(1, 3), keepdims=True)
+    var = ((g[:, sel] - mean) ** 2).mean(axis=(1, 3), keepdims=True)
+    y = (g - mean) / np.sqrt(var + eps)
+    return y.reshape(x.shape) * np.asarray(scale) + np.asarray(bias)
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_group_norm_matches_float64_two_pass(masked):
+    rng = np.random.default_rng(3)
+    k, s, c, groups = 5, 9, 16, 4
+    # heatmap-head-like values: a large per-channel offset on top of the spread (1e5 in the model)
+    x = (rng.normal(size=(k, s, s, c)) * 50 + rng.normal(size=(1, 1, 1, c)) * 1e5).astype(np.float32)
+    scale = (1 + 0.1 * rng.normal(size=c)).astype(np.float32)
+    bias = (0.1 * rng.normal(size=c)).astype(np.float32)
+    valid = np.arange(s) < (6 if masked else s)
+    mask = valid[:, None] & valid[None, :]
+    want = _group_norm_reference(x, scale, bias, groups, mask)
+    # the statistics are float32 at highest precision even under a lower default matmul precision
+    with jax.default_matmul_precision("bfloat16"):
+        got = np.asarray(jax.jit(lambda x: group_norm(x, scale, bias, groups, jnp.asarray(mask) if masked else None))(x))
+    np.testing.assert_allclose(got[:, mask], want[:, mask], atol=2e-3)
+    # (a CPU computes float32 dots in float32 whatever the setting: check the requested precision)
+    jaxpr = jax.make_jaxpr(lambda x: group_norm(x, scale, bias, groups, jnp.asarray(mask)))(x)
+    dots = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "dot_general"]
+    assert dots and all(e.params["precision"] == (jax.lax.Precision.HIGHEST,) * 2 for e in dots)
+
+    # gradients agree with the plain-reduction formulation
+    def plain(x):
+        g = x.reshape(k, s, s, groups, c // groups)
+        m = jnp.asarray(mask, x.dtype)[:, :, None, None]
+        n = jnp.sum(m) * (c // groups)
+        mean = jnp.sum(g * m, axis=(1, 2, 4), keepdims=True) / n
+        var = jnp.sum(((g - mean) * m) ** 2, axis=(1, 2, 4), keepdims=True) / n
+        return ((g - mean) / jnp.sqrt(var + 1e-5)).reshape(x.shape) * scale + bias
+
+    xs = jnp.asarray(x / 1e4)
+    cot = jnp.asarray(rng.normal(size=x.shape).astype(np.float32)) * jnp.asarray(mask, jnp.float32)[:, :, None]
+    g_new = jax.vjp(lambda x: group_norm(x, scale, bias, groups, jnp.asarray(mask)), xs)[1](cot)[0]
+    g_old = jax.vjp(plain, xs)[1](cot)[0]
+    np.testing.assert_allclose(np.asarray(g_new), np.asarray(g_old), rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(g_old))))

@@ -104,23 +104,27 @@ def group_norm(x, scale, bias, num_groups: int, mask=None, eps: float = 1e-5):
     """GroupNorm over the spatial axes of x [..., H, W, C]; `mask` [H, W] restricts the statistics.
 
     Two-pass biased variance as torch.nn.GroupNorm (values reach 1e5 in the heatmap head, where the
-    one-pass formula loses precision).
+    one-pass formula loses precision). The masked sums over the H*W positions are float32 matmuls
+    against the mask (highest precision whatever the default): on CPU 2x faster forward and
+    backward than reductions over the non-adjacent (H, W, channels-of-group) axes (docs/NOTES.md,
+    session 8), same values up to summation order.
     """
     *lead, h, w, c = x.shape
     out_dtype = x.dtype
     x = x.astype(jnp.promote_types(x.dtype, jnp.float32))  # statistics in float32 (bf16 compute)
-    g = x.reshape(*lead, h, w, num_groups, c // num_groups)
-    if mask is None:
-        m = jnp.ones((h, w), x.dtype)
-    else:
-        m = mask.astype(x.dtype)
-    m = m[:, :, None, None]
-    n = jnp.sum(m) * (c // num_groups)
-    axes = (-4, -3, -1)
-    mean = jnp.sum(g * m, axis=axes, keepdims=True) / n
-    d = (g - mean) * m
-    var = jnp.sum(d * d, axis=axes, keepdims=True) / n
-    y = (g - mean) * (1.0 / jnp.sqrt(var + eps))
+    cg = c // num_groups
+    xf = x.reshape(*lead, h * w, c)
+    m = jnp.ones((h * w,), x.dtype) if mask is None else mask.reshape(h * w).astype(x.dtype)
+    n = jnp.sum(m) * cg
+
+    def group_mean(t):  # [..., P, C] -> masked mean per group, broadcast back to [..., 1, C]
+        s = jnp.einsum("...pc,p->...c", t, m, precision=lax.Precision.HIGHEST)
+        s = jnp.sum(s.reshape(*lead, num_groups, cg), axis=-1, keepdims=True) / n
+        return jnp.broadcast_to(s, (*lead, num_groups, cg)).reshape(*lead, 1, c)
+
+    d = xf - group_mean(xf)
+    var = group_mean(d * d)
+    y = d * (1.0 / jnp.sqrt(var + eps))
     return (y.reshape(x.shape) * scale + bias).astype(out_dtype)
 
 
