@@ -155,9 +155,11 @@ def test_match_set_and_keypoints(run):
     assert np.isfinite(k0).all() and np.isfinite(k1).all()
 
 
+@pytest.mark.parametrize("short", [True, False], ids=["inference_form", "training_form"])
 @pytest.mark.parametrize("prefix", ["", "forced_scale."])
-def test_fine_stage_teacher_forced(official_model, prefix):
-    """The fine stage on the official match list of pair (d), including the re-run at scale 2.3."""
+def test_fine_stage_teacher_forced(official_model, prefix, short):
+    """The fine stage on the official match list of pair (d), including the re-run at scale 2.3,
+    with the window attention contracted as inference does (short) and as training does."""
     z = load_pair("tiny_full_128x160")
     im0, im1, _ = pair_inputs(z)
     m = official_model
@@ -170,7 +172,7 @@ def test_fine_stage_teacher_forced(official_model, prefix):
         nw = R.window_size(scale)
         assert int(nw) == int(np.floor(5 * np.float64(z[prefix + "out.scales"][0])))
         canvas = [c for c in m.cfg.fine_canvas_sizes if c >= int(nw)][0]
-        res, fi = m.fine_module.intermediates(FinePair(f.f2_0, f.f2_1, I.y0, I.y1, 20, 20), c0, c1, direction, nw, canvas)
+        res, fi = m.fine_module.intermediates(FinePair(f.f2_0, f.f2_1, I.y0, I.y1, 20, 20), c0, c1, direction, nw, canvas, short=short)
     n = int(nw)
     nf = int(z["meta.NF_forced" if prefix else "meta.NF"])
     for key, ours in (

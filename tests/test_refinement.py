@@ -172,3 +172,17 @@ def test_group_norm_matches_float64_two_pass(masked):
     g_new = jax.vjp(lambda x: group_norm(x, scale, bias, groups, jnp.asarray(mask)), xs)[1](cot)[0]
     g_old = jax.vjp(plain, xs)[1](cot)[0]
     np.testing.assert_allclose(np.asarray(g_new), np.asarray(g_old), rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(g_old))))
+
+
+@pytest.mark.parametrize("shape", [(7, 25, 4, 4), (3, 25, 8, 16), (2, 40, 4, 8)])
+def test_linear_attention_short_form_equals_matmul_form(shape):
+    from adamatcher_jax.nn.attention import linear_attention
+
+    kq, kk, kv, km = jax.random.split(jax.random.PRNGKey(len(shape) + shape[0]), 4)
+    q, k, v = (jax.random.normal(kx, shape) * 2 for kx in (kq, kk, kv))
+    qm = jax.random.bernoulli(km, 0.8, shape[:2])
+    km_ = jax.random.bernoulli(kq, 0.7, shape[:2])
+    for masks in ((None, None), (qm, km_)):
+        want = linear_attention(q, k, v, *masks)
+        got = linear_attention(q, k, v, *masks, short=True)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-6, atol=2e-6 * float(jnp.max(jnp.abs(want))))

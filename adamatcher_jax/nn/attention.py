@@ -12,11 +12,16 @@ from flax import nnx
 from .layers import layer_norm, linear
 
 
-def linear_attention(q, k, v, q_mask=None, kv_mask=None, eps: float = 1e-6):
+def linear_attention(q, k, v, q_mask=None, kv_mask=None, eps: float = 1e-6, *, short: bool = False):
     """Linear attention (Katharopoulos et al.) with the elu+1 feature map.
 
     q: [..., L, H, D]; k, v: [..., S, H, D]; masks [..., L] / [..., S] (bool). A masked query gets 0.
     `V / S ... * S` mirrors the official code (they cancel except for rounding and eps).
+    short: contract with broadcast products and sums instead of batched matmuls. For many short
+    sequences (the fine stage's 5x5 windows) XLA CPU runs the [..., H] batch of tiny matmuls
+    slowly: the forward is 2.7x faster this way at the outdoor fine shapes (1000 windows, 8 heads
+    of 16), equal up to summation order (~3e-7 relative); its reverse pass is slower, so
+    differentiated code keeps the matmul form (docs/NOTES.md, session 8).
     """
     qf = jax.nn.elu(q) + 1.0
     kf = jax.nn.elu(k) + 1.0
@@ -28,6 +33,10 @@ def linear_attention(q, k, v, q_mask=None, kv_mask=None, eps: float = 1e-6):
         v = v * m
     s = v.shape[-3]
     v = v / s
+    if short:
+        kv = jnp.sum(kf[..., :, :, :, None] * v[..., :, :, None, :], axis=-4)  # [..., H, D, V]
+        z = 1.0 / (jnp.sum(qf * jnp.sum(kf, axis=-3)[..., None, :, :], axis=-1) + eps)
+        return jnp.sum(qf[..., :, :, :, None] * kv[..., None, :, :, :], axis=-2) * z[..., None] * s
     kv = jnp.einsum("...shd,...shv->...hdv", kf, v)
     z = 1.0 / (jnp.einsum("...lhd,...hd->...lh", qf, jnp.sum(kf, axis=-3)) + eps)
     out = jnp.einsum("...lhd,...hdv->...lhv", qf, kv) * z[..., None] * s
@@ -57,7 +66,7 @@ class EncoderLayer(nnx.Module):
         self.pre_norm_kv = layer_norm(d, rngs=rngs)
         self.norm2 = layer_norm(d, rngs=rngs)
 
-    def __call__(self, x, source, x_mask=None, source_mask=None):
+    def __call__(self, x, source, x_mask=None, source_mask=None, *, short: bool = False):
         q = self.pre_norm_q(x)
         kv = self.pre_norm_kv(source)
         msg = linear_attention(
@@ -66,6 +75,7 @@ class EncoderLayer(nnx.Module):
             _heads(self.v_proj(kv), self.nhead),
             x_mask,
             source_mask,
+            short=short,
         )
         x = x + self.merge(_merge_heads(msg))
         h = jax.nn.gelu(self.mlp_0(self.norm2(x)), approximate=False)

@@ -101,25 +101,27 @@ class FineModule(nnx.Module):
         o = jnp.where(d1, m0, m1)
         return (jnp.where(d1, win1, win0), jnp.where(d1, win0, win1)), (q, o)
 
-    def attend(self, q, o):
+    def attend(self, q, o, *, short: bool = False):
+        """Window self + cross attention; short: the forward-only contraction (`linear_attention`)."""
         sa, ca = self.attention.layers
-        q = sa(q, q)
-        o = sa(o, o)
+        q = sa(q, q, short=short)
+        o = sa(o, o, short=short)
         q_self, o_self = q, o
-        q = ca(q, o)
-        o = ca(o, q)  # sequential: uses the updated query
+        q = ca(q, o, short=short)
+        o = ca(o, q, short=short)  # sequential: uses the updated query
         return (q_self, o_self), (q, o)
 
-    def chunk(self, pair: FinePair, cell0, cell1, direction, nw, canvas: int):
+    def chunk(self, pair: FinePair, cell0, cell1, direction, nw, canvas: int, *, short: bool = False):
         _, (q, o) = self.windows(pair, cell0, cell1, direction)
-        _, (q, o) = self.attend(q, o)
+        _, (q, o) = self.attend(q, o, short=short)
         rel, std, *_ = refinement.heatmap_expectation(self.head, o, q[:, (refinement.WINDOW**2) // 2], nw, canvas)
         return rel, std
 
-    def intermediates(self, pair: FinePair, cell0, cell1, direction, nw, canvas: int):
-        """Everything the fine stage computes for K slots (static canvas; for inspection/tests)."""
+    def intermediates(self, pair: FinePair, cell0, cell1, direction, nw, canvas: int, *, short: bool = True):
+        """Everything the fine stage computes for K slots (static canvas; for inspection/tests).
+        short: the attention contraction of inference (True) or of training (False)."""
         (wq, wo), (q, o) = self.windows(pair, cell0, cell1, direction)
-        (qs, os_), (qa, oa) = self.attend(q, o)
+        (qs, os_), (qa, oa) = self.attend(q, o, short=short)
         centre = qa[:, (refinement.WINDOW**2) // 2]
         rel, std, heat, aligned, logits = refinement.heatmap_expectation(self.head, oa, centre, nw, canvas)
         inter = FineIntermediates(wq, wo, q, o, qs, os_, qa, oa, aligned, logits, heat)
@@ -159,7 +161,7 @@ class FineModule(nnx.Module):
                     s = i * chunk
                     cc0 = jax.lax.dynamic_slice(c0, (s,), (chunk,))
                     cc1 = jax.lax.dynamic_slice(c1, (s,), (chunk,))
-                    r, d = self.chunk(pair, cc0, cc1, direction, nw, canvas)
+                    r, d = self.chunk(pair, cc0, cc1, direction, nw, canvas, short=True)
                     rel = jax.lax.dynamic_update_slice(rel, r, (s, 0))
                     std = jax.lax.dynamic_update_slice(std, d, (s,))
                     return i + 1, rel, std
