@@ -33,14 +33,16 @@ def linear_attention(q, k, v, q_mask=None, kv_mask=None, eps: float = 1e-6, *, s
         v = v * m
     s = v.shape[-3]
     v = v / s
+    ksum = jnp.sum(kf, axis=-3)
     if short:
         kv = jnp.sum(kf[..., :, :, :, None] * v[..., :, :, None, :], axis=-4)  # [..., H, D, V]
-        z = 1.0 / (jnp.sum(qf * jnp.sum(kf, axis=-3)[..., None, :, :], axis=-1) + eps)
-        return jnp.sum(qf[..., :, :, :, None] * kv[..., None, :, :, :], axis=-2) * z[..., None] * s
-    kv = jnp.einsum("...shd,...shv->...hdv", kf, v)
-    z = 1.0 / (jnp.einsum("...lhd,...hd->...lh", qf, jnp.sum(kf, axis=-3)) + eps)
-    out = jnp.einsum("...lhd,...hdv->...lhv", qf, kv) * z[..., None] * s
-    return out
+        z = 1.0 / (jnp.sum(qf * ksum[..., None, :, :], axis=-1) + eps)
+        out = jnp.sum(qf[..., :, :, :, None] * kv[..., None, :, :, :], axis=-2)
+    else:
+        kv = jnp.einsum("...shd,...shv->...hdv", kf, v)
+        z = 1.0 / (jnp.einsum("...lhd,...hd->...lh", qf, ksum) + eps)
+        out = jnp.einsum("...lhd,...hdv->...lhv", qf, kv)
+    return out * z[..., None] * s
 
 
 def _heads(x, nhead):
