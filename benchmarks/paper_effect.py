@@ -13,7 +13,8 @@ Per bin: precision@3px, correct matches per pair, homography accuracy @3/5 px (c
 RANSAC estimate) and mean reprojection error. Prints the tables, writes JSON (benchmarks/results/
 paper_effect.json) and a plot per source (docs/paper_effect_<source>.png: correct matches and
 homography accuracy vs bin, one line per model). With run directories it also plots their
-training curves (docs/paper_effect_training.png) and reports their training wall hours.
+training curves (docs/paper_effect_training.png) and reports their training compute hours up to
+the evaluated checkpoint (log intervals / logged step rates: pauses between sittings excluded).
 """
 
 from __future__ import annotations
@@ -42,8 +43,8 @@ def _weights(spec: str, step: int | None):
     p = Path(path)
     run = p if p.is_dir() else None
     if run is not None and step is not None:
-        return name, run, _checkpoint_weights(run, step)
-    return name, run, (p / "model.npz" if run is not None else p)
+        return name, run, _checkpoint_weights(run, step), step
+    return name, run, (p / "model.npz" if run is not None else p), None
 
 
 def _checkpoint_weights(run: Path, step: int) -> Path:
@@ -143,23 +144,41 @@ def _plot(rows_by_model: dict, path: Path, title: str):
     save_rgb(path, np.concatenate([left, right], 1))
 
 
-def _training(runs: dict, path: Path) -> dict:
-    """Loss and validation curves of the runs; returns their training wall hours."""
+def _records(run: Path) -> tuple[list, list]:
+    """Training and validation records of a run, one per step (a resumed run logs the steps after
+    its last checkpoint again: the last record of a step is kept), sorted by step."""
+    recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    tr = sorted({r["step"]: r for r in recs if "loss" in r}.values(), key=lambda r: r["step"])
+    vr = sorted({r["step"]: r for r in recs if "val" in r}.values(), key=lambda r: r["step"])
+    return tr, vr
+
+
+def training_hours(records: list, upto: int | None = None) -> float:
+    """Hours of training compute up to step `upto` (None: the whole log): each log interval's
+    steps divided by its logged step rate, so pauses between sittings (and evaluations) do not
+    count. `records`: the training records of `_records`."""
+    hours, prev = 0.0, 0
+    for r in records:
+        if upto is not None and r["step"] > upto:
+            break
+        if r.get("steps_per_s"):
+            hours += (r["step"] - prev) / r["steps_per_s"] / 3600
+        prev = r["step"]
+    return hours
+
+
+def _training(runs: dict, path: Path) -> None:
+    """Loss and validation curves of the runs (name -> run directory) -> PNG."""
     from adamatcher_jax.viz import line_plot, save_rgb
 
-    loss, val, hours = {}, {}, {}
+    loss, val = {}, {}
     for name, run in runs.items():
-        recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
-        # a resumed run logs the steps after its last checkpoint again: keep the last record of a step
-        tr = sorted({r["step"]: r for r in recs if "loss" in r}.values(), key=lambda r: r["step"])
-        vr = sorted({r["step"]: r for r in recs if "val" in r}.values(), key=lambda r: r["step"])
+        tr, vr = _records(run)
         if tr:
             s = np.array([r["step"] for r in tr])
             y = np.array([r["loss"] for r in tr])
             k = min(20, len(y))
             loss[name] = (s[k - 1 :], np.convolve(y, np.ones(k) / k, mode="valid"))
-            prev = np.concatenate([[0], s[:-1]])  # steps since the previous log
-            hours[name] = float(sum((n - p) / r["steps_per_s"] for n, p, r in zip(s, prev, tr) if r.get("steps_per_s")) / 3600)
         if vr:
             val[name] = ([r["step"] for r in vr], [r["val"].get("precision@3px", np.nan) for r in vr])
     if loss:
@@ -167,7 +186,6 @@ def _training(runs: dict, path: Path) -> dict:
         if val:
             panels.append(line_plot(val, xlabel="step", ylabel="val precision@3px", title="validation", ylim=(0, 1)))
         save_rgb(path, np.concatenate(panels, 1))
-    return hours
 
 
 def main(argv=None):
@@ -188,9 +206,9 @@ def main(argv=None):
     from adamatcher_jax.evaluation.scale_pairs import ScaleBinnedPairs, ScaleSetConfig, summarize
 
     specs = [_weights(m, a.step) for m in a.model]
-    models = {n: w for n, _, w in specs}
+    models = {n: w for n, _, w, _ in specs}
     runs = {}  # training curves: one per run directory (two checkpoints of one run share it)
-    for n, r, _ in specs:
+    for n, r, _, _ in specs:
         if r is not None and r not in runs.values():
             runs[n] = r
     t0 = time.time()
@@ -208,21 +226,24 @@ def main(argv=None):
         summary[source] = rows
         print(f"\n## {source} pairs\n\n{_table(rows)}")
         _plot(rows, plots / f"paper_effect{tag}_{source}.png", source + (f" ({a.threshold=})" if a.threshold is not None else ""))
-    hours = _training(runs, plots / "paper_effect_training.png") if runs else {}
+    if runs:
+        _training(runs, plots / "paper_effect_training.png")
+    # compute hours of each evaluated run model up to its checkpoint (the whole log for model.npz)
+    hours = {n: training_hours(_records(r)[0], st) for n, r, _, st in specs if r is not None}
     meta = {
         "models": {n: str(w) for n, w in models.items()},
         "step": a.step,
         "threshold": a.threshold,
         "synthetic": {"photos": a.photos, "per_bin": a.per_bin, "seed": a.seed, "size": a.size},
         "real": {"root": a.real, "resize": a.resize},
-        "training_wall_hours": hours,
+        "training_compute_hours": hours,  # up to each evaluated checkpoint, pauses excluded
         "eval_seconds": time.time() - t0,
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
     out = Path(a.output or REPO / "benchmarks" / "results" / f"paper_effect{tag}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"meta": meta, "summary": summary, "pairs": res}, indent=1, default=float))
-    print(f"\ntraining wall hours: {hours}\nwrote {out} and {plots}/paper_effect{tag}_*.png")
+    print(f"\ntraining compute hours (to the evaluated checkpoints): {hours}\nwrote {out} and {plots}/paper_effect{tag}_*.png")
     return 0
 
 

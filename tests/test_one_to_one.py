@@ -172,10 +172,18 @@ def test_paper_effect_script_tables_both_models(tmp_path):
         rows = res["summary"]["synthetic"][name]
         assert [r["bin"] for r in rows] == ["[1, 1.5)", "[1.5, 2.5)", "[2.5, 3.5)", "[3.5, 5]"] and all(r["pairs"] == 1 for r in rows)
         assert len(res["pairs"]["synthetic"][name]) == 4
-    assert res["meta"]["training_wall_hours"]["one_to_one"] == pytest.approx(5 * 10 / 0.5 / 3600)
+    assert res["meta"]["training_compute_hours"]["one_to_one"] == pytest.approx(5 * 10 / 0.5 / 3600)
     assert res["meta"]["threshold"] == 0.3
     # NAME=RUN@STEP picks a checkpoint of that run (this run has none)
-    assert mod._weights(f"x={ada}", None) == ("x", None, ada) and mod._weights(f"y={run}", None) == ("y", run, run / "model.npz")
+    assert mod._weights(f"x={ada}", None) == ("x", None, ada, None)
+    assert mod._weights(f"y={run}", None) == ("y", run, run / "model.npz", None)
+    # compute hours count each log interval at its own step rate, only up to the evaluated step
+    tr, _ = mod._records(run)
+    assert [r["step"] for r in tr] == [10, 20, 30, 40, 50] and tr[3]["loss"] == 2.6  # resumed steps: the last record
+    assert mod.training_hours(tr, 30) == pytest.approx(3 * 10 / 0.5 / 3600)
+    recs = [{"step": 100, "steps_per_s": 1.0}, {"step": 150, "steps_per_s": 0.25}, {"step": 200, "steps_per_s": 2.0}]
+    assert mod.training_hours(recs) == pytest.approx((100 / 1.0 + 50 / 0.25 + 50 / 2.0) / 3600)
+    assert mod.training_hours(recs, 150) == pytest.approx((100 + 200) / 3600) and mod.training_hours(recs, 99) == 0
     with pytest.raises(FileNotFoundError, match="checkpoints/7"):
         mod._weights(f"z={run}@7", None)
     for f in ("paper_effect_synthetic.png", "paper_effect_training.png"):
