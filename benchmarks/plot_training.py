@@ -1,9 +1,25 @@
 #!/usr/bin/env python3
-"""Training curves of a run directory -> PNG: `python benchmarks/plot_training.py runs/bundled docs/training_curve.png`."""
+"""Training curves of one or more sittings / stages -> PNG.
+
+    python benchmarks/plot_training.py runs/bundled docs/training_curve.png
+    python benchmarks/plot_training.py stage1=docs/training/a.jsonl stage2=runs/b docs/training_curve.png \
+        [--dev benchmarks/results/paper_effect_dev.json]
+
+Each STAGE is a run directory (its metrics.jsonl) or a metrics .jsonl, optionally named NAME=...;
+the last argument is the output picture. Stages are drawn one after the other: the steps of a stage
+continue from the last step of the previous one (a stage that starts from the previous one's
+weights, `model.init`). A resumed run logs the steps after its last checkpoint again: the last
+record of a step is kept. The right panel shows the logged validations (precision@3px, homography
+acc@5px) and, with --dev, the held-out synthetic evaluation of `benchmarks/paper_effect.py` for
+the checkpoints it evaluated (models given as RUN@STEP: correct matches per pair and
+precision@3px, mean over the scale bins), placed on the step axis of the stage of that run.
+"""
 
 from __future__ import annotations
 
+import argparse
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -13,33 +29,89 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from adamatcher_jax.viz import line_plot, save_rgb  # noqa: E402
 
 
-def main(run: str, out: str) -> int:
-    rows = [json.loads(x) for x in (Path(run) / "metrics.jsonl").read_text().splitlines() if x.strip()]
-    train = {}
-    for r in rows:  # a resumed run may log a step twice: keep the last
+def _log(path: Path) -> Path:
+    log = path / "metrics.jsonl" if path.is_dir() else path
+    if not log.is_file():
+        raise SystemExit(f"plot_training: no training log {log}")
+    return log
+
+
+def read_stage(path: Path) -> tuple[dict, dict]:
+    """(step -> training record, step -> validation dict) of one log, last record per step."""
+    train, val = {}, {}
+    for i, line in enumerate(_log(path).read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            r = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise SystemExit(f"plot_training: {_log(path)} line {i} is not JSON ({e})") from None
         if "loss" in r:
             train[r["step"]] = r
-    val = {r["step"]: r["val"] for r in rows if "val" in r}
-    steps = np.array(sorted(train))
-    loss = np.array([train[s]["loss"] for s in steps])
-    k = max(1, len(loss) // 20)
-    smooth = np.convolve(loss, np.ones(k) / k, mode="valid")
-    left = line_plot({"loss": (steps, loss), f"mean of {k}": (steps[k - 1 :], smooth)}, xlabel="step", ylabel="loss", title="training loss")
-    vs = np.array(sorted(val))
-    right = line_plot(
-        {
-            "match precision @3px": (vs, [val[s]["precision@3px"] for s in vs]),
-            "homography acc @5px": (vs, [val[s]["homography_acc@5px"] for s in vs]),
-        },
-        xlabel="step",
-        ylabel="fraction",
-        title="validation (held-out synthetic pairs)",
-        ylim=(0, 1),
-    )
-    save_rgb(out, np.concatenate([left, right], 1))
-    print(f"{len(steps)} logged steps (last {steps[-1]}), {len(vs)} validations -> {out}")
+        if "val" in r:
+            val[r["step"]] = r["val"]
+    if not train:
+        raise SystemExit(f"plot_training: {_log(path)} has no training records (no 'loss')")
+    return train, val
+
+
+def dev_points(dev_json: Path) -> dict:
+    """run directory -> {step: (correct matches per pair, precision@3px)}, means over the bins of
+    the synthetic rows of a paper_effect.py JSON, for its models that are checkpoints of runs."""
+    res = json.loads(Path(dev_json).read_text())
+    out: dict = {}
+    for name, weights in res["meta"]["models"].items():
+        m = re.fullmatch(r"(.*)/model_step(\d+)\.npz", weights)
+        rows = res["summary"]["synthetic"].get(name)
+        if m is None or not rows:
+            continue
+        correct = float(np.mean([r["correct_per_pair"] for r in rows]))
+        precision = float(np.mean([r["precision@3px"] for r in rows]))
+        out.setdefault(str(Path(m.group(1)).resolve()), {})[int(m.group(2))] = (correct, precision)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("paths", nargs="+", metavar="STAGE ... OUT.png")
+    ap.add_argument("--dev", help="paper_effect.py JSON of checkpoints of these runs (RUN@STEP models)")
+    a = ap.parse_args(argv)
+    if len(a.paths) < 2:
+        ap.error("give at least one stage and the output picture")
+    *stages, out = a.paths
+    dev = dev_points(Path(a.dev)) if a.dev else {}
+    loss, val, dev_c, dev_p = {}, {}, {}, {}
+    offset = 0
+    for spec in stages:
+        name, _, path = spec.rpartition("=")
+        path = Path(path)
+        if not name:
+            name = path.stem if path.suffix else path.name
+        train, v = read_stage(path)
+        steps = np.array(sorted(train))
+        y = np.array([train[s]["loss"] for s in steps])
+        k = max(1, min(20, len(y) // 5))
+        loss[f"{name} (mean of {k})"] = (offset + steps[k - 1 :], np.convolve(y, np.ones(k) / k, mode="valid"))
+        if v:
+            vs = sorted(v)
+            val[f"{name} val precision@3px"] = ([offset + s for s in vs], [v[s].get("precision@3px", np.nan) for s in vs])
+        d = dev.get(str(path.resolve() if path.is_dir() else path.parent.resolve()), {})
+        if d:
+            ds = sorted(d)
+            dev_c[f"{name} correct / pair"] = ([offset + s for s in ds], [d[s][0] for s in ds])
+            dev_p[f"{name} precision@3px"] = ([offset + s for s in ds], [d[s][1] for s in ds])
+        offset += int(steps[-1])
+    panels = [line_plot(loss, xlabel="step (stages one after the other)", ylabel="training loss", title="training loss")]
+    if val or dev_p:
+        panels.append(
+            line_plot({**val, **dev_p}, xlabel="step", ylabel="fraction", title="validation (held-out synthetic pairs)", ylim=(0, 1))
+        )
+    if dev_c:
+        panels.append(line_plot(dev_c, xlabel="step", ylabel="correct matches / pair", title="held-out synthetic pairs (paper_effect.py)"))
+    save_rgb(out, np.concatenate(panels, 1))
+    print(f"{len(stages)} stage(s), {offset} steps, {sum(len(x[0]) for x in dev_c.values())} dev points -> {out}")
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main(*sys.argv[1:3]))
+    raise SystemExit(main())

@@ -32,3 +32,36 @@ def test_inference_profile_script_reports_every_stage(tmp_path):
     for name in ("backbone", "interaction", "fine", "whole"):
         assert r["stages"][name]["flops"] > 0 and 0 < r["stages"][name]["fraction_of_matmul_rate"], name
     assert r["stages"]["whole"]["flops"] >= r["stages"]["backbone"]["flops"]
+
+
+def test_plot_training_joins_stages_and_dev_checkpoints(tmp_path):
+    """benchmarks/plot_training.py: two stages one after the other (steps continue), a resumed
+    step's last record kept, validations and paper_effect.py checkpoint points drawn; a log with
+    no training records or a bad line is a clear error."""
+    mod = _load("plot_training")
+    one, run = tmp_path / "one.jsonl", tmp_path / "run"
+    run.mkdir()
+    one.write_text("".join(json.dumps({"step": s, "loss": 3.0 - s / 100}) + "\n" for s in range(10, 110, 10)))
+    recs = [{"step": s, "loss": 2.0} for s in (10, 20, 30)] + [{"step": 20, "loss": 1.0}, {"step": 30, "val": {"precision@3px": 0.4}}]
+    (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in recs) + "\n")
+    train, val = mod.read_stage(run)
+    assert sorted(train) == [10, 20, 30] and train[20]["loss"] == 1.0 and val == {30: {"precision@3px": 0.4}}
+    rows = [{"correct_per_pair": c, "precision@3px": p} for c, p in ((10, 0.5), (20, 0.3))]
+    dev = {
+        "meta": {"models": {"a": str(run / "model_step20.npz"), "b": str(tmp_path / "other.npz")}},
+        "summary": {"synthetic": {"a": rows, "b": rows}},
+    }
+    (tmp_path / "dev.json").write_text(json.dumps(dev))
+    assert mod.dev_points(tmp_path / "dev.json") == {str(run.resolve()): {20: (15.0, 0.4)}}
+    out = tmp_path / "curve.png"
+    assert mod.main([f"first={one}", str(run), str(out), "--dev", str(tmp_path / "dev.json")]) == 0
+    import cv2
+
+    img = cv2.imread(str(out))
+    assert img is not None and img.shape[1] == 3 * 640  # loss, validation, dev panels
+    (tmp_path / "bad.jsonl").write_text('{"step": 1, "val": {}}\n')
+    with pytest.raises(SystemExit, match="no training records"):
+        mod.main([str(tmp_path / "bad.jsonl"), str(out)])
+    (tmp_path / "bad.jsonl").write_text("{not json\n")
+    with pytest.raises(SystemExit, match="line 1 is not JSON"):
+        mod.main([str(tmp_path / "bad.jsonl"), str(out)])
