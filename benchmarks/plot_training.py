@@ -107,7 +107,7 @@ def main(argv=None) -> int:
             line_plot({**val, **dev_p}, xlabel="step", ylabel="fraction", title="validation (held-out synthetic pairs)", ylim=(0, 1))
         )
     if dev_c:
-        panels.append(line_plot(dev_c, xlabel="step", ylabel="correct matches / pair", title="held-out synthetic pairs (paper_effect.py)"))
+        panels.append(line_plot(dev_c, xlabel="step", ylabel="correct / pair", title="dev: paper_effect.py"))
     save_rgb(out, np.concatenate(panels, 1))
     print(f"{len(stages)} stage(s), {offset} steps, {sum(len(x[0]) for x in dev_c.values())} dev points -> {out}")
     return 0
