@@ -147,8 +147,8 @@ def test_training_starts_from_given_weights(tmp_path):
 
 def test_homography_validation_of_the_bundled_model():
     """Validation on held-out synthetic pairs reports sane figures for the bundled model (measured
-    precision@3px 0.33 with 20 matches per pair on these 6 pairs at step 5500 with the official 0.5
-    threshold; the shipped config's 0.2 gives more matches)."""
+    precision@3px 0.33 with 20 matches per pair on these 6 pairs for the first stage at step 5500
+    with the official 0.5 threshold; the shipped config's 0.2 gives more matches)."""
     from adamatcher_jax.bundled import DEFAULT_MODEL
     from adamatcher_jax.convert import load_official
     from adamatcher_jax.training.loop import validate
