@@ -145,12 +145,11 @@ def _plot(rows_by_model: dict, path: Path, title: str):
 
 
 def _records(run: Path) -> tuple[list, list]:
-    """Training and validation records of a run, one per step (a resumed run logs the steps after
-    its last checkpoint again: the last record of a step is kept), sorted by step."""
-    recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
-    tr = sorted({r["step"]: r for r in recs if "loss" in r}.values(), key=lambda r: r["step"])
-    vr = sorted({r["step"]: r for r in recs if "val" in r}.values(), key=lambda r: r["step"])
-    return tr, vr
+    """Training and validation records of a run, one per step (`read_metrics`), sorted by step."""
+    from adamatcher_jax.training.loop import read_metrics
+
+    train, val = read_metrics(run)
+    return [train[s] for s in sorted(train)], [{"step": s, "val": val[s]} for s in sorted(val)]
 
 
 def training_hours(records: list, upto: int | None = None) -> float:

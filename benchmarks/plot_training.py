@@ -9,10 +9,11 @@ Each STAGE is a run directory (its metrics.jsonl) or a metrics .jsonl, optionall
 the last argument is the output picture. Stages are drawn one after the other: the steps of a stage
 continue from the last step of the previous one (a stage that starts from the previous one's
 weights, `model.init`). A resumed run logs the steps after its last checkpoint again: the last
-record of a step is kept. The right panel shows the logged validations (precision@3px, homography
-acc@5px) and, with --dev, the held-out synthetic evaluation of `benchmarks/paper_effect.py` for
+record of a step is kept. The middle panel shows the logged validations (precision@3px) and, with
+--dev, the held-out synthetic evaluation of `benchmarks/paper_effect.py` for
 the checkpoints it evaluated (models given as RUN@STEP: correct matches per pair and
-precision@3px, mean over the scale bins), placed on the step axis of the stage of that run.
+precision@3px, mean over the scale bins; correct matches in a third panel), placed on the step
+axis of the stage of that run.
 """
 
 from __future__ import annotations
@@ -26,32 +27,18 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from adamatcher_jax.training.loop import read_metrics  # noqa: E402
 from adamatcher_jax.viz import line_plot, save_rgb  # noqa: E402
-
-
-def _log(path: Path) -> Path:
-    log = path / "metrics.jsonl" if path.is_dir() else path
-    if not log.is_file():
-        raise SystemExit(f"plot_training: no training log {log}")
-    return log
 
 
 def read_stage(path: Path) -> tuple[dict, dict]:
     """(step -> training record, step -> validation dict) of one log, last record per step."""
-    train, val = {}, {}
-    for i, line in enumerate(_log(path).read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            r = json.loads(line)
-        except json.JSONDecodeError as e:
-            raise SystemExit(f"plot_training: {_log(path)} line {i} is not JSON ({e})") from None
-        if "loss" in r:
-            train[r["step"]] = r
-        if "val" in r:
-            val[r["step"]] = r["val"]
+    try:
+        train, val = read_metrics(path)
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"plot_training: {e}") from None
     if not train:
-        raise SystemExit(f"plot_training: {_log(path)} has no training records (no 'loss')")
+        raise SystemExit(f"plot_training: {path} has no training records (no 'loss')")
     return train, val
 
 

@@ -252,5 +252,28 @@ def train(cfg: RunConfig, out_dir, *, log=print, progress: bool = True, stop_aft
     return {"step": int(hs.step), "last": last, "weights": str(out / "model.npz"), "processes": n_proc, "devices": n_dev}
 
 
+def read_metrics(path) -> tuple[dict, dict]:
+    """A run's `metrics.jsonl` (the run directory or the file) -> (step -> training record,
+    step -> validation dict). A resumed run logs the steps after its last checkpoint again: the last
+    record of a step is kept. A missing file or a line that is not JSON is an error naming it."""
+    path = Path(path)
+    log = path / "metrics.jsonl" if path.is_dir() else path
+    if not log.is_file():
+        raise FileNotFoundError(f"no training log {log}")
+    train, val = {}, {}
+    for i, line in enumerate(log.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            r = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{log} line {i} is not JSON ({e})") from None
+        if "loss" in r:
+            train[r["step"]] = r
+        if "val" in r:
+            val[r["step"]] = r["val"]
+    return train, val
+
+
 def _quiet(*_a, **_k):
     pass
