@@ -33,10 +33,35 @@ def pytest_collection_modifyitems(items):
     items.sort(key=lambda item: rank.get(item.path.name, len(HEAVY_FIRST)))  # stable: module order kept
 
 
+MISSING_REASON = "shared fixtures live beside the repository"
+STRICT_ENV = "ADAMATCHER_REQUIRE_SHARED"  # =1: a missing fixture fails its test instead of skipping it
+
+
 def require(path: Path):
     if not path.exists():
-        pytest.skip(f"{path} not present (shared fixtures live beside the repository)")
+        msg = f"{path} not present ({MISSING_REASON}; ADAMATCHER_SHARED names another folder)"
+        if os.environ.get(STRICT_ENV, "") not in ("", "0"):
+            pytest.fail(f"{msg}; {STRICT_ENV} is set", pytrace=False)
+        pytest.skip(msg)
     return path
+
+
+def pytest_report_header(config):
+    state = "found" if REFERENCE.exists() and DATA.exists() else "NOT FOUND: the parity and data tests will be skipped"
+    return f"adamatcher-jax shared fixtures: {SHARED} ({state})"
+
+
+def pytest_terminal_summary(terminalreporter):
+    """Say loudly how many tests skipped for missing fixtures (a quiet `s` hides lost coverage)."""
+    skipped = terminalreporter.stats.get("skipped", [])
+    n = sum(MISSING_REASON in str(getattr(r, "longrepr", "")) for r in skipped)
+    if n:
+        terminalreporter.write_line(
+            f"WARNING: {n} test(s) skipped because {SHARED} lacks fixtures; set ADAMATCHER_SHARED "
+            f"to the shared folder, or {STRICT_ENV}=1 to fail them",
+            yellow=True,
+            bold=True,
+        )
 
 
 @pytest.fixture(scope="session")
