@@ -60,7 +60,11 @@ def _checkpoint_weights(run: Path, step: int) -> Path:
     from adamatcher_jax.training.run_config import RunConfig
     from adamatcher_jax.training.step import init_state, make_optimizer
 
-    saved = json.loads((run / "checkpoints" / str(step) / "config.json").read_text())
+    cfg_path = run / "checkpoints" / str(step) / "config.json"
+    if not cfg_path.exists():
+        have = sorted(int(d.name) for d in (run / "checkpoints").glob("*") if d.name.isdigit())
+        raise SystemExit(f"{run}: no checkpoint {step} (checkpoints: {', '.join(map(str, have)) or 'none'})")
+    saved = json.loads(cfg_path.read_text())
     cfg = RunConfig.from_dict(saved)
     gd, like = init_state(AdaMatcher(cfg.model_config(), rngs=nnx.Rngs(0)), make_optimizer(cfg.optim))
     state, _, _ = Checkpointer(run / "checkpoints").restore(like, saved, step=step)

@@ -3,14 +3,14 @@
 
     python benchmarks/plot_training.py runs/bundled docs/training_curve.png
     python benchmarks/plot_training.py stage1=docs/training/a.jsonl stage2=runs/b docs/training_curve.png \
-        [--dev benchmarks/results/paper_effect_dev.json]
+        [--dev stage1_dev.json --dev stage2_dev.json]
 
 Each STAGE is a run directory (its metrics.jsonl) or a metrics .jsonl, optionally named NAME=...;
 the last argument is the output picture. Stages are drawn one after the other: the steps of a stage
 continue from the last step of the previous one (a stage that starts from the previous one's
 weights, `model.init`). A resumed run logs the steps after its last checkpoint again: the last
 record of a step is kept. The middle panel shows the logged validations (precision@3px) and, with
---dev, the held-out synthetic evaluation of `benchmarks/paper_effect.py` for
+--dev (repeatable: e.g. one JSON per stage), the held-out synthetic evaluation of `benchmarks/paper_effect.py` for
 the checkpoints it evaluated (models given as RUN@STEP: correct matches per pair and
 precision@3px, mean over the scale bins; correct matches in a third panel), placed on the step
 axis of the stage of that run.
@@ -61,12 +61,15 @@ def dev_points(dev_json: Path) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("paths", nargs="+", metavar="STAGE ... OUT.png")
-    ap.add_argument("--dev", help="paper_effect.py JSON of checkpoints of these runs (RUN@STEP models)")
+    ap.add_argument("--dev", action="append", default=[], help="paper_effect.py JSON of RUN@STEP checkpoints; repeatable")
     a = ap.parse_args(argv)
     if len(a.paths) < 2:
         ap.error("give at least one stage and the output picture")
     *stages, out = a.paths
-    dev = dev_points(Path(a.dev)) if a.dev else {}
+    dev: dict = {}
+    for f in a.dev:
+        for run, pts in dev_points(Path(f)).items():
+            dev.setdefault(run, {}).update(pts)
     loss, val, dev_c, dev_p = {}, {}, {}, {}
     offset = 0
     for spec in stages:

@@ -1,6 +1,8 @@
 """The benchmark scripts run and report what they promise (their timings are not asserted)."""
 
+import contextlib
 import importlib.util
+import io
 import json
 
 import pytest
@@ -55,6 +57,13 @@ def test_plot_training_joins_stages_and_dev_checkpoints(tmp_path):
     assert mod.dev_points(tmp_path / "dev.json") == {str(run.resolve()): {20: (15.0, 0.4)}}
     out = tmp_path / "curve.png"
     assert mod.main([f"first={one}", str(run), str(out), "--dev", str(tmp_path / "dev.json")]) == 0
+    # a second --dev file adds its checkpoints of the same run (one JSON per stage / sitting)
+    dev2 = {"meta": {"models": {"c": str(run / "model_step30.npz")}}, "summary": {"synthetic": {"c": rows}}}
+    (tmp_path / "dev2.json").write_text(json.dumps(dev2))
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert mod.main([str(run), str(out), "--dev", str(tmp_path / "dev.json"), "--dev", str(tmp_path / "dev2.json")]) == 0
+    assert "2 dev points" in printed.getvalue()
     import cv2
 
     img = cv2.imread(str(out))
