@@ -184,8 +184,12 @@ def test_paper_effect_script_tables_both_models(tmp_path):
     recs = [{"step": 100, "steps_per_s": 1.0}, {"step": 150, "steps_per_s": 0.25}, {"step": 200, "steps_per_s": 2.0}]
     assert mod.training_hours(recs) == pytest.approx((100 / 1.0 + 50 / 0.25 + 50 / 2.0) / 3600)
     assert mod.training_hours(recs, 150) == pytest.approx((100 + 200) / 3600) and mod.training_hours(recs, 99) == 0
-    with pytest.raises(FileNotFoundError, match="checkpoints/7"):
+    with pytest.raises(SystemExit, match=r"no checkpoint 7 \(checkpoints: none\)"):
         mod._weights(f"z={run}@7", None)
+    (run / "checkpoints" / "20").mkdir(parents=True)
+    (run / "checkpoints" / "10").mkdir()
+    with pytest.raises(SystemExit, match=r"no checkpoint 15 \(checkpoints: 10, 20\)"):  # names the steps it has
+        mod._weights(f"z={run}@15", None)
     for f in ("paper_effect_synthetic.png", "paper_effect_training.png"):
         assert (tmp_path / f).stat().st_size > 1000
     # the evaluation matcher keeps the saved assignment unless told otherwise
