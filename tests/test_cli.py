@@ -294,3 +294,9 @@ def test_picture_scales_with_the_image_and_has_a_legend():
         assert (corner == 255).all(axis=2).sum() > 0.01 * corner.shape[0] * corner.shape[1]
     # darkened top half, untouched bottom half
     assert np.median(small[h_s // 4 : h_s // 2 - 8, :640]) < 60 and np.median(small[h_s // 2 + 8 :, :640]) == 128
+
+
+def test_repeated_pairs_flags_accumulate():
+    """`eval --pairs a b --pairs c` reads all three files (argparse's default keeps only the last)."""
+    args = cli.build_parser().parse_args(["eval", "pose", "--data", "d", "--pairs", "a", "b", "--pairs", "c"])
+    assert args.pairs == ["a", "b", "c"]

@@ -113,6 +113,10 @@ def test_train_cli_config_and_errors(tmp_path):
     run = [sys.executable, str(REPO / "train.py"), "--config", str(REPO / "configs" / "tiny_smoke.json"), "--out", str(tmp_path)]
     p = subprocess.run(run + ["--set", "train.steps=3", "--print-config"], capture_output=True, text=True)
     assert p.returncode == 0 and json.loads(p.stdout)["train"]["steps"] == 3
+    # --set given twice: both apply (argparse's default would keep only the last)
+    p = subprocess.run(run + ["--set", "train.steps=3", "--set", "data.size=320", "optim.lr=1e-4", "--print-config"], capture_output=True, text=True)
+    c = json.loads(p.stdout)
+    assert p.returncode == 0 and (c["train"]["steps"], c["data"]["size"], c["optim"]["lr"]) == (3, 320, 1e-4)
     p = subprocess.run(run + ["--set", "train.stepz=3"], capture_output=True, text=True)
     assert p.returncode == 2 and "unknown config key" in p.stderr and "Traceback" not in p.stderr
     p = subprocess.run(run + ["--set", 'data.images=["/nonexistent"]'], capture_output=True, text=True)
