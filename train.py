@@ -16,7 +16,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", help="JSON config (see configs/); defaults apply for missing keys")
     ap.add_argument("--out", required=True, help="run directory (checkpoints, metrics.jsonl, model.npz)")
-    ap.add_argument("--set", nargs="*", action="extend", default=[], metavar="SECTION.KEY=VALUE", help="config overrides, e.g. train.steps=200")
+    ap.add_argument(
+        "--set", nargs="*", action="extend", default=[], metavar="SECTION.KEY=VALUE", help="config overrides, e.g. train.steps=200"
+    )
     ap.add_argument("--stop-after", type=int, default=None, help="leave after this many steps (resume later)")
     ap.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     ap.add_argument("--no-progress", action="store_true")

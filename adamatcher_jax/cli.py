@@ -361,7 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="evaluate on a benchmark (homography index, HPatches, pose pairs, MegaDepth, ScanNet)")
     e.add_argument("benchmark", choices=BENCHMARKS)
     e.add_argument("--data", required=True, help="dataset root (shared/data for 'homography'; images root for megadepth/scannet)")
-    e.add_argument("--pairs", nargs="*", action="extend", help="pairs file(s): pose .json/.npz, MegaDepth scene-info .npz, ScanNet test.npz")
+    e.add_argument(
+        "--pairs", nargs="*", action="extend", help="pairs file(s): pose .json/.npz, MegaDepth scene-info .npz, ScanNet test.npz"
+    )
     e.add_argument("--intrinsics", help="ScanNet intrinsics.npz")
     e.add_argument("--subset", default="all", choices=["all", "i", "v"], help="HPatches subset")
     common(e)

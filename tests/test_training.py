@@ -114,7 +114,9 @@ def test_train_cli_config_and_errors(tmp_path):
     p = subprocess.run(run + ["--set", "train.steps=3", "--print-config"], capture_output=True, text=True)
     assert p.returncode == 0 and json.loads(p.stdout)["train"]["steps"] == 3
     # --set given twice: both apply (argparse's default would keep only the last)
-    p = subprocess.run(run + ["--set", "train.steps=3", "--set", "data.size=320", "optim.lr=1e-4", "--print-config"], capture_output=True, text=True)
+    p = subprocess.run(
+        run + ["--set", "train.steps=3", "--set", "data.size=320", "optim.lr=1e-4", "--print-config"], capture_output=True, text=True
+    )
     c = json.loads(p.stdout)
     assert p.returncode == 0 and (c["train"]["steps"], c["data"]["size"], c["optim"]["lr"]) == (3, 320, 1e-4)
     p = subprocess.run(run + ["--set", "train.stepz=3"], capture_output=True, text=True)
