@@ -61,6 +61,7 @@ def main() -> int:
         "scannet_sample": "adamatcher-jax eval pose --data ../shared/data --pairs ../shared/data/pose/scannet_sample/pairs.json",
     }
     docs = Path(a.docs)
+    docs.mkdir(parents=True, exist_ok=True)  # a new --docs folder (e.g. a candidate model's report)
     for name, pairs in sets.items():
         res = {
             "OpenCV SIFT": P.evaluate(pairs, P.SIFTMatcher(), Path(a.out) / f"{name}_sift", benchmark=name),

@@ -1,5 +1,6 @@
 """End to end: the CLI and the Python API on real images, and the errors users hit."""
 
+import json
 import subprocess
 import sys
 
@@ -125,6 +126,19 @@ def test_default_model_is_used_without_weights():
         pytest.skip("no bundled default model in this checkout")
     p = subprocess.run([sys.executable, "-m", "adamatcher_jax.cli", "match", "a.jpg", "b.jpg"], capture_output=True, text=True, cwd=REPO)
     assert p.returncode == 2 and "image not found" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_bundled_model_keeps_as_many_matches_as_the_cli():
+    """`match_images` / `Matcher.from_weights` on the bundled model use the match slots saved with
+    it; they must equal `adamatcher-jax match`'s default, so the Python API, the command line and
+    docs/RESULTS.md (measured through the CLI's evaluation) return the same matches."""
+    if not bundled.DEFAULT_MODEL.exists():
+        pytest.skip("no bundled default model in this checkout")
+    from adamatcher_jax.convert import CONFIG_KEY
+
+    saved = json.loads(str(np.load(bundled.DEFAULT_MODEL)[CONFIG_KEY]))
+    for command in (["match", "a.jpg", "b.jpg"], ["eval", "homography", "--data", "d"]):
+        assert saved["max_matches"] == cli.build_parser().parse_args(command).max_matches, command
 
 
 def test_match_pairs_skips_and_reports_failures(tmp_path, weights):
