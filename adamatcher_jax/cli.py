@@ -305,6 +305,16 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def _max_matches_arg(p) -> None:
+    """--max-matches, defaulting to the model config's own default (the bundled model saves the same)."""
+    from .config import AdaMatcherConfig  # light: dataclasses only
+
+    n = AdaMatcherConfig.max_matches
+    p.add_argument(
+        "--max-matches", type=_positive("--max-matches"), default=n, help=f"match slots; the most confident are kept (default {n})"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="adamatcher-jax", description="AdaMatcher feature matching in JAX")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -319,9 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
             default=832,
             help="longest side (floored to /32, padded to a square; default 832) or 'none' (pad only)",
         )
-        p.add_argument(
-            "--max-matches", type=_positive("--max-matches"), default=4096, help="match slots; the most confident are kept (default 4096)"
-        )
+        _max_matches_arg(p)
         p.add_argument(
             "--no-cache",
             dest="cache",
@@ -395,9 +403,7 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--size", type=_size_arg, required=True, help="input HEIGHTxWIDTH of image0 (multiples of 32)")
     x.add_argument("--size1", type=_size_arg, help="input HEIGHTxWIDTH of image1 (default: --size)")
     x.add_argument("--batch", type=_positive("--batch"), default=None, help="export for batches of this many pairs (default: one pair)")
-    x.add_argument(
-        "--max-matches", type=_positive("--max-matches"), default=4096, help="match slots; the most confident are kept (default 4096)"
-    )
+    _max_matches_arg(x)
     x.add_argument("--platform", action="append", help="lower for this platform (cpu, cuda, rocm, tpu; repeat for several)")
     x.add_argument("--weights-as-argument", action="store_true", help="weights as the first argument (<output>.weights.npz)")
     x.add_argument("--no-cache", dest="cache", action="store_false", help=argparse.SUPPRESS)

@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..config import AdaMatcherConfig
 from ..progress import Progress
 from . import metrics
 from .reports import describe
@@ -60,7 +61,7 @@ class AdaMatcherMatcher:
         weights,
         resize: int | None = 832,
         square: bool = True,
-        max_matches: int = 4096,
+        max_matches: int = AdaMatcherConfig.max_matches,
         assignment: str | None = None,
         compute_dtype: str = "float32",
         overrides: dict | None = None,
@@ -68,7 +69,6 @@ class AdaMatcherMatcher:
         """assignment: "adaptive" / "one_to_one" (None: the saved config's, adaptive for official
         checkpoints); overrides: further model config fields (e.g. thresholds) on top of the saved
         config."""
-        from ..config import AdaMatcherConfig
         from ..convert import load_official
         from ..matcher import Matcher
 
