@@ -4,7 +4,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+
+def xla_flags(devices: int = 1) -> str:
+    """The XLA flags of the tests (and of the processes they start) with `devices` host devices.
+
+    LLVM's backend optimisation level 0: the suite is compile bound (each test compiles a model or
+    a training step and runs it a few times), and at level 0 XLA CPU compiles ~2x faster but runs
+    generated loops slower (on one core of the 2-core CI machine, tiny training step at 256 px:
+    compile 71 s -> 37.5 s, step 953 -> 1705 ms; level 1: 48 s and 922 ms). Measured per module
+    from a cold cache, default -> level 0: test_one_to_one + test_parity 324 -> 238 s,
+    test_transforms + test_bf16 + test_cli 622 -> 450 s (level 1: 302 s for the first two). No
+    fast-math setting: float semantics stay IEEE, so every tolerance and bit-identity test applies;
+    users' programs (the default level) are the ones the benchmarks time."""
+    return f"--xla_force_host_platform_device_count={devices} --xla_backend_optimization_level=0"
+
+
+os.environ.setdefault("XLA_FLAGS", xla_flags(1))
 # Persistent compilation cache: training steps take ~1 min to compile on 2 CPU cores; the tests
 # (and the subprocesses they start) compile the same step several times.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax"))

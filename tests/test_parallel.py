@@ -15,11 +15,11 @@ import textwrap
 import numpy as np
 import pytest
 
-from .conftest import DATA, REPO, require
+from .conftest import DATA, REPO, require, xla_flags
 
 pytestmark = pytest.mark.slow
 
-TWO_DEVICES = "--xla_force_host_platform_device_count=2"
+TWO_DEVICES = xla_flags(2)
 
 COMMON = """
 # 224x224: the smallest pairs training accepts (fastest compile and step)
@@ -126,7 +126,7 @@ def _train(out, steps, *, processes=1, extra=()):
         assert p.returncode == 0, p.stderr[-3000:]
         return json.loads(p.stdout[p.stdout.index('{\n  "step"') :])  # the summary train.py prints last
     port = _free_port()
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    env = dict(os.environ, XLA_FLAGS=xla_flags(1))
     procs = [
         subprocess.Popen(
             args + ["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(processes), "--process-id", str(i)],

@@ -77,12 +77,25 @@ def test_features(run):
         assert rel_err(getattr(I, f"hs{i}"), z[f"ficas.stage2.hs{i}"][0]) < FEAT_RTOL
 
 
+def _check_attn_mask(ours, ref_logit, ref_mask):
+    """attn_mask = sigmoid(<hs, x_mid>) with logits up to ~700: the feature tolerance (1e-5 of
+    max|logit|) becomes up to 0.25 * 1e-5 * 700 = 1.7e-3 on the sigmoid, above PROB_ATOL (measured
+    1.04e-3 on one element on an AMD EPYC CPU, 0.75e-3 on Intel). So: the logit, recovered from our
+    mask where it is not saturated, within the feature tolerance; the mask within what that allows."""
+    m = np.asarray(ours, np.float64)
+    live = (m > 1e-3) & (m < 1 - 1e-3)
+    scale = np.abs(ref_logit).max()
+    if live.any():
+        assert np.abs(np.log(m[live] / (1 - m[live])) - ref_logit[live]).max() < FEAT_RTOL * scale
+    np.testing.assert_allclose(m, ref_mask, atol=max(PROB_ATOL, 0.25 * FEAT_RTOL * scale))
+
+
 def test_covisibility_and_probabilities(run):
     z, out, it = run
     I, C = it.interaction, it.coarse
     for i in (0, 1):
         np.testing.assert_allclose(getattr(I, f"cas{i}"), z[f"ficas.cas_score{i}"][0], atol=PROB_ATOL)
-        np.testing.assert_allclose(getattr(I, f"attn_mask{i}"), z[f"cas.attn_mask{i}"][0, 0], atol=PROB_ATOL)
+        _check_attn_mask(getattr(I, f"attn_mask{i}"), z[f"cas.attn_logit{i}"][0, 0], z[f"cas.attn_mask{i}"][0, 0])
         np.testing.assert_allclose(getattr(out, f"covisibility{i}"), z[f"ficas.cas_score{i}"][0], atol=PROB_ATOL)
     sim = np.asarray(C.scores.sim)
     if "coarse.sim_matrix" in z:

@@ -10,6 +10,7 @@ import pytest
 from flax import nnx
 
 from adamatcher_jax import AdaMatcher, tiny
+from adamatcher_jax.training import loop
 from adamatcher_jax.training.checkpoint import Checkpointer, TrainCheckpointError
 from adamatcher_jax.training.data import SyntheticConfig, SyntheticPairs, batches, list_images
 from adamatcher_jax.training.loop import train
@@ -36,6 +37,10 @@ def runs(tmp_path_factory):
     train(cfg, b, progress=False, stop_after=2)  # interrupted after 2 steps ...
     assert Checkpointer(b / "checkpoints").latest_step() == 2
     train(cfg, b, progress=False)  # ... and resumed to 4
+    # the three calls shared one jitted step, traced once (the restored state has the fresh
+    # state's avals and placement: no second trace, no second executable)
+    step = list(loop._STEPS.values())[-1]
+    assert step._cache_size() == 1
     return cfg, a, b
 
 

@@ -39,6 +39,24 @@ def _assert_tree_close(a, b, atol=1e-5):
             np.testing.assert_allclose(x, y, atol=atol, rtol=1e-5)
 
 
+SLOT_FIELDS = ("keypoints0", "keypoints1", "confidence", "valid", "std", "cell0", "cell1")
+
+
+def _assert_same_matches_any_slot_order(a, b, atol):
+    """Equal outputs up to the order of the match slots: slots of equal confidence are ranked by
+    the top-k, whose order among ties may differ between two differently compiled programs (the
+    fixture README: compare matches as sets). Slots are put in (valid, cell0, cell1) order first."""
+
+    def order(m):
+        return np.lexsort((np.asarray(m.cell1), np.asarray(m.cell0), ~np.asarray(m.valid)))
+
+    ia, ib = order(a), order(b)
+    sort = {f: (np.asarray(getattr(a, f))[ia], np.asarray(getattr(b, f))[ib]) for f in SLOT_FIELDS}
+    rest = [f for f in a._fields if f not in SLOT_FIELDS]
+    _assert_tree_close([x for x, _ in sort.values()], [y for _, y in sort.values()], atol=atol)
+    _assert_tree_close([getattr(a, f) for f in rest], [getattr(b, f) for f in rest], atol=atol)
+
+
 def test_jit_equals_eager(jitted):
     apply, f, var = jitted
     im0, im1 = _images(0)
@@ -131,7 +149,7 @@ def test_refined_keypoints_carry_gradients(official_model):
 
     (val, out), (gp, gi) = jax.jit(jax.value_and_grad(refined, argnums=(0, 1), has_aux=True))(params, jnp.asarray(im0))
     ref = jax.jit(infer)((params, rest), im0, im1)
-    _assert_tree_close(out, ref, atol=1e-3)  # the differentiable path computes the same matches
+    _assert_same_matches_any_slot_order(out, ref, atol=1e-3)  # the differentiable path computes the same matches
     assert int(out.valid.sum()) == 191
     head = gp["fine_module"]["heatmap_conv_3"]["kernel"][...]
     assert np.isfinite(np.asarray(head)).all() and np.abs(np.asarray(head)).max() > 0

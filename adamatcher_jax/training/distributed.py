@@ -85,9 +85,11 @@ class ProcessShard:
 def to_host(tree):
     """Numpy copies of (replicated) arrays, also of arrays spanning other processes' devices."""
 
-    def get(x):
+    def local(x):
         if isinstance(x, jax.Array) and not x.is_fully_addressable:
-            return np.asarray(x.addressable_data(0))
-        return np.asarray(jax.device_get(x))
+            return x.addressable_data(0)
+        return x
 
-    return jax.tree.map(get, tree)
+    # one device_get for the whole tree: it starts every copy before waiting on any (a state has
+    # ~2000 leaves; one blocking copy per leaf cost seconds per checkpoint)
+    return jax.tree.map(np.asarray, jax.device_get(jax.tree.map(local, tree)))

@@ -131,6 +131,29 @@ def validate(graphdef, state, pairs, max_matches: int = 512, threshold: float | 
     }
 
 
+# The jitted steps of the last few train() calls in this process. A fresh jax.jit per call would
+# trace the step again (~7 s for the tiny preset on one core) and fetch its executable from the
+# persistent cache (~5 s) although nothing changed; notebooks, sweeps and the tests call train()
+# several times in one process. The key is everything the step closes over: the model's graph (its
+# structure and static config), the optimizer config (a step built with an equal config's `tx`
+# computes the same update of the same optimizer state), the device mesh and the step options;
+# the state and batch shapes are jit's own cache key.
+_STEPS: dict = {}
+_STEPS_KEEP = 4
+
+
+def _step_for(graphdef, tx, cfg: RunConfig, mesh, mode):
+    t = cfg.train
+    key = (graphdef, cfg.optim, mesh, mode, t.precision, t.padding, t.remat)
+    step = _STEPS.pop(key, None)
+    if step is None:
+        step = compiled_step(graphdef, tx, mesh, mode=mode or "shard_map", precision=t.precision, padding=t.padding, remat=t.remat)
+    _STEPS[key] = step  # most recently used last
+    while len(_STEPS) > _STEPS_KEEP:
+        _STEPS.pop(next(iter(_STEPS)))
+    return step
+
+
 def train(cfg: RunConfig, out_dir, *, log=print, progress: bool = True, stop_after: int | None = None) -> dict:
     """Run (or resume) training; returns a summary dict. `cfg`: a RunConfig (or its dict).
     `stop_after`: leave after this many steps in this call (to train across sittings)."""
@@ -147,6 +170,11 @@ def train(cfg: RunConfig, out_dir, *, log=print, progress: bool = True, stop_aft
         load_official_into(model, sd, source=cfg.model.init)
     tx = make_optimizer(cfg.optim)
     graphdef, state = init_state(model, tx)
+    n_proc, n_dev = jax.process_count(), jax.device_count()
+    parallel = n_dev > 1 if t.data_parallel == "auto" else bool(t.data_parallel)
+    mode = t.parallel if parallel else None
+    mesh = data_mesh() if parallel else None
+    step_fn = _step_for(graphdef, tx, cfg, mesh, mode)
     ck = Checkpointer(out / "checkpoints", keep=t.keep)
     data_state = None
     main = dist.is_main()
@@ -158,8 +186,6 @@ def train(cfg: RunConfig, out_dir, *, log=print, progress: bool = True, stop_aft
         # different programs (a resumed run would miss the persistent compilation cache)
         state = jax.device_put(dist.to_host(state))
         log(f"resumed from {ck.directory / str(ck.latest_step())} (step {int(state.step)})")
-    n_proc, n_dev = jax.process_count(), jax.device_count()
-    parallel = n_dev > 1 if t.data_parallel == "auto" else bool(t.data_parallel)
     if n_proc > 1 and not parallel:
         raise ValueError("a multi-process run is data parallel: train.data_parallel must be 'auto' or true")
     if t.batch_size % (n_dev if parallel else 1):
@@ -172,17 +198,6 @@ def train(cfg: RunConfig, out_dir, *, log=print, progress: bool = True, stop_aft
     if data_state is not None:
         it.set_state(data_state)
     val_pairs = build_data(cfg, validation=True) if t.val_every else None
-    mode = t.parallel if parallel else None
-    mesh = data_mesh() if parallel else None
-    step_fn = compiled_step(
-        graphdef,
-        tx,
-        mesh,
-        mode=mode or "shard_map",
-        precision=t.precision,
-        padding=t.padding,
-        remat=t.remat,
-    )
     if mode == "pmap":
         if n_proc > 1:
             raise ValueError("train.parallel 'pmap' is single-process here; use 'shard_map' across processes")
