@@ -202,6 +202,13 @@ def main(argv=None):
     ap.add_argument("--real", default=str(SHARED / "data"), help="shared/data root (real homography pairs); '' to skip")
     ap.add_argument("--resize", type=int, default=512, help="longest side of the real pairs")
     ap.add_argument("--threshold", type=float, default=None, help="one proposal threshold for both assignments")
+    ap.add_argument(
+        "--max-matches",
+        type=int,
+        default=None,
+        help="match slots of every model (default: each model's own; the tiny preset's 512 truncates "
+        "near pairs, the bundled model and the CLI keep 4096)",
+    )
     ap.add_argument("--tag", default="", help="suffix of the output names (e.g. one run per threshold)")
     ap.add_argument("--output", default=None, help="JSON (default benchmarks/results/paper_effect[_TAG].json)")
     ap.add_argument("--plots", default=str(REPO / "docs"), help="folder of the plots")
@@ -216,7 +223,7 @@ def main(argv=None):
             runs[n] = r
     t0 = time.time()
     pairs = ScaleBinnedPairs(a.photos, ScaleSetConfig(size=a.size, per_bin=a.per_bin, seed=a.seed))
-    over = _thresholds(a.threshold)
+    over = _thresholds(a.threshold) | ({} if a.max_matches is None else {"max_matches": a.max_matches})
     res = {"synthetic": _synthetic(models, pairs, over)}
     if a.real:
         res["real"] = _real(models, Path(a.real), a.resize, over)
@@ -237,6 +244,7 @@ def main(argv=None):
         "models": {n: str(w) for n, w in models.items()},
         "step": a.step,
         "threshold": a.threshold,
+        "max_matches": a.max_matches,
         "synthetic": {"photos": a.photos, "per_bin": a.per_bin, "seed": a.seed, "size": a.size},
         "real": {"root": a.real, "resize": a.resize},
         "training_compute_hours": hours,  # up to each evaluated checkpoint, pauses excluded
