@@ -164,7 +164,9 @@ def test_paper_effect_script_tables_both_models(tmp_path):
         "--real",
         "",
         "--threshold",
-        "0.3",
+        "0.0",
+        "--max-matches",
+        "8",
     ]
     assert mod.main(argv + ["--output", str(out), "--plots", str(tmp_path)]) == 0
     res = json.loads(out.read_text())
@@ -173,7 +175,10 @@ def test_paper_effect_script_tables_both_models(tmp_path):
         assert [r["bin"] for r in rows] == ["[1, 1.5)", "[1.5, 2.5)", "[2.5, 3.5)", "[3.5, 5]"] and all(r["pairs"] == 1 for r in rows)
         assert len(res["pairs"]["synthetic"][name]) == 4
     assert res["meta"]["training_compute_hours"]["one_to_one"] == pytest.approx(5 * 10 / 0.5 / 3600)
-    assert res["meta"]["threshold"] == 0.3
+    assert res["meta"]["threshold"] == 0.0 and res["meta"]["max_matches"] == 8
+    # --max-matches overrides the models' own 64 slots (threshold 0: every pair fills them)
+    counts = [r["matches"] for n in ("adaptive", "one_to_one") for r in res["pairs"]["synthetic"][n]]
+    assert max(counts) == 8
     # NAME=RUN@STEP picks a checkpoint of that run (this run has none)
     assert mod._weights(f"x={ada}", None) == ("x", None, ada, None)
     assert mod._weights(f"y={run}", None) == ("y", run, run / "model.npz", None)

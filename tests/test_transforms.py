@@ -51,9 +51,10 @@ def _assert_same_matches_any_slot_order(a, b, atol):
         return np.lexsort((np.asarray(m.cell1), np.asarray(m.cell0), ~np.asarray(m.valid)))
 
     ia, ib = order(a), order(b)
-    sort = {f: (np.asarray(getattr(a, f))[ia], np.asarray(getattr(b, f))[ib]) for f in SLOT_FIELDS}
+    _assert_tree_close(
+        [np.asarray(getattr(a, f))[ia] for f in SLOT_FIELDS], [np.asarray(getattr(b, f))[ib] for f in SLOT_FIELDS], atol=atol
+    )
     rest = [f for f in a._fields if f not in SLOT_FIELDS]
-    _assert_tree_close([x for x, _ in sort.values()], [y for _, y in sort.values()], atol=atol)
     _assert_tree_close([getattr(a, f) for f in rest], [getattr(b, f) for f in rest], atol=atol)
 
 
