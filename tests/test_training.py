@@ -175,3 +175,42 @@ def test_homography_validation_of_the_bundled_model():
     # train.val_threshold: the validation matches at the given proposal threshold
     strict = validate(gd, type("S", (), {"params": params, "rest": rest}), pairs, threshold=0.8)
     assert strict["matches"] < v["matches"]
+
+
+def test_synthetic_noise_follows_max_noise(tmp_path):
+    """`data.max_noise` sets the std of the photometric noise (uniform in [0, max_noise] per
+    image): on a flat photo every other photometric change is a constant, so the std of a view is
+    its noise. The default keeps the stream of earlier runs (the same draws, 0.03)."""
+    from adamatcher_jax.training.data import make_pair
+    from adamatcher_jax.training.loop import build_data
+
+    photo = np.full((300, 300, 3), 128, np.uint8)
+
+    def stds(**over):
+        cfg = SyntheticConfig(size=64, max_rotation=0.0, max_perspective=0.0, max_shift=0.0, **over)
+        out = []
+        for i in range(24):
+            p = make_pair(photo, np.random.default_rng(i), cfg)
+            out += [p[f"image{v}"][p[f"valid{v}"]].std() for v in "01"]
+        return np.array(out)
+
+    assert SyntheticConfig().max_noise == load_config(REPO / "configs" / "tiny_smoke.json").data.max_noise == 0.03
+    assert stds(max_noise=0.0).max() < 1e-5
+    s = stds()
+    assert s.max() <= 0.03 * 1.05 and s.mean() > 0.01
+    s = stds(max_noise=0.2)
+    assert s.max() <= 0.2 * 1.05 and s.mean() > 0.06  # uniform in [0, 0.2], a little clipped
+    # the run config reaches the source, and a bad value names the key
+    (tmp_path / "p.png").write_bytes(cv2_png(photo))
+    cfg = load_config(REPO / "configs" / "tiny_smoke.json", [f'data.images=["{tmp_path}"]', "data.max_noise=0.2"])
+    assert build_data(cfg).cfg.max_noise == 0.2
+    with pytest.raises(ValueError, match="max_noise must be in"):
+        build_data(cfg.override(["data.max_noise=-0.1"]))
+
+
+def cv2_png(img):
+    import cv2
+
+    ok, buf = cv2.imencode(".png", img)
+    assert ok
+    return buf.tobytes()

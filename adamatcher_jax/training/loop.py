@@ -79,7 +79,13 @@ def build_data(cfg: RunConfig, *, validation: bool = False):
     d = as_run_config(cfg).data
     if d.kind != "synthetic":
         return _real_data(d, validation)
-    syn = SyntheticConfig(size=d.size, max_zoom=d.max_zoom, max_rotation=d.max_rotation, max_perspective=d.max_perspective)
+    syn = SyntheticConfig(
+        size=d.size,
+        max_zoom=d.max_zoom,
+        max_rotation=d.max_rotation,
+        max_perspective=d.max_perspective,
+        max_noise=d.max_noise,
+    )
     if validation:
         folders = d.val_images or d.images
         return SyntheticPairs(list_images(folders), syn, seed=d.val_seed, length=d.val_pairs)

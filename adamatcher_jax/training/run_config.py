@@ -67,6 +67,7 @@ class DataSection:
     max_zoom: float = 4.0
     max_rotation: float = 30.0
     max_perspective: float = 0.3
+    max_noise: float = 0.03  # synthetic: std of the photometric noise, uniform in [0, max_noise] per image
     seed: int = 0
     num_threads: int = 2
     val_images: str | tuple[str, ...] | None = None  # synthetic validation folders (default: images)
