@@ -199,6 +199,8 @@ def main(argv=None):
     ap.add_argument("--per-bin", type=int, default=16)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--max-rotation", type=float, default=15.0, help="synthetic pairs: rotation per view (degrees)")
+    ap.add_argument("--max-noise", type=float, default=0.03, help="synthetic pairs: photometric noise std (up to)")
     ap.add_argument("--real", default=str(SHARED / "data"), help="shared/data root (real homography pairs); '' to skip")
     ap.add_argument("--resize", type=int, default=512, help="longest side of the real pairs")
     ap.add_argument("--threshold", type=float, default=None, help="one proposal threshold for both assignments")
@@ -222,7 +224,10 @@ def main(argv=None):
         if r is not None and r not in runs.values():
             runs[n] = r
     t0 = time.time()
-    pairs = ScaleBinnedPairs(a.photos, ScaleSetConfig(size=a.size, per_bin=a.per_bin, seed=a.seed))
+    pairs = ScaleBinnedPairs(
+        a.photos,
+        ScaleSetConfig(size=a.size, per_bin=a.per_bin, seed=a.seed, max_rotation=a.max_rotation, max_noise=a.max_noise),
+    )
     over = _thresholds(a.threshold) | ({} if a.max_matches is None else {"max_matches": a.max_matches})
     res = {"synthetic": _synthetic(models, pairs, over)}
     if a.real:
@@ -245,7 +250,14 @@ def main(argv=None):
         "step": a.step,
         "threshold": a.threshold,
         "max_matches": a.max_matches,
-        "synthetic": {"photos": a.photos, "per_bin": a.per_bin, "seed": a.seed, "size": a.size},
+        "synthetic": {
+            "photos": a.photos,
+            "per_bin": a.per_bin,
+            "seed": a.seed,
+            "size": a.size,
+            "max_rotation": a.max_rotation,
+            "max_noise": a.max_noise,
+        },
         "real": {"root": a.real, "resize": a.resize},
         "training_compute_hours": hours,  # up to each evaluated checkpoint, pauses excluded
         "eval_seconds": time.time() - t0,

@@ -123,6 +123,14 @@ def test_scale_binned_pairs_are_deterministic_and_in_their_bins():
         assert r["precision"] == 1.0 and r["correct"] == len(g) and r["corner_error"] < 0.1 and r["mean_reprojection_error"] < 1e-3
         recs.append({"bin": p["bin"], **r})
     assert a[0]["ratio"] != ScaleBinnedPairs(photos, ScaleSetConfig(size=128, per_bin=2, seed=4))[0]["ratio"]
+    # a harder variant (more rotation and noise): same bins, other images, a noisier view
+    h = ScaleBinnedPairs(photos, ScaleSetConfig(size=128, per_bin=2, seed=3, max_rotation=45.0, max_noise=0.2))
+    assert h[0]["bin"] == 0 and not np.array_equal(h[0]["H_0to1"], a[0]["H_0to1"])
+    lap = [
+        float(np.abs(np.diff(x[0]["image1"], axis=1)).mean())
+        for x in (a, ScaleBinnedPairs(photos, ScaleSetConfig(size=128, per_bin=2, seed=3, max_noise=0.5)))
+    ]
+    assert lap[1] > 2 * lap[0]
     rows = summarize(recs + [{"bin": 0, **pair_metrics(np.zeros((0, 2)), np.zeros((0, 2)), np.eye(3), (128, 128))}])
     assert [r["pairs"] for r in rows] == [3, 2, 2, 2]
     assert rows[0]["homography_acc@3px"] == pytest.approx(2 / 3) and rows[1]["homography_acc@5px"] == 1.0
@@ -167,6 +175,8 @@ def test_paper_effect_script_tables_both_models(tmp_path):
         "0.0",
         "--max-matches",
         "8",
+        "--max-rotation",
+        "40",
     ]
     assert mod.main(argv + ["--output", str(out), "--plots", str(tmp_path)]) == 0
     res = json.loads(out.read_text())
@@ -176,6 +186,7 @@ def test_paper_effect_script_tables_both_models(tmp_path):
         assert len(res["pairs"]["synthetic"][name]) == 4
     assert res["meta"]["training_compute_hours"]["one_to_one"] == pytest.approx(5 * 10 / 0.5 / 3600)
     assert res["meta"]["threshold"] == 0.0 and res["meta"]["max_matches"] == 8
+    assert res["meta"]["synthetic"]["max_rotation"] == 40.0 and res["meta"]["synthetic"]["max_noise"] == 0.03
     # --max-matches overrides the models' own 64 slots (threshold 0: every pair fills them)
     counts = [r["matches"] for n in ("adaptive", "one_to_one") for r in res["pairs"]["synthetic"][n]]
     assert max(counts) == 8

@@ -57,6 +57,7 @@ class ScaleSetConfig:
     max_rotation: float = 15.0
     max_perspective: float = 0.1
     photometric: bool = True
+    max_noise: float = 0.03  # photometric noise std, uniform in [0, max_noise] per image (training's default)
     tries: int = 20  # redraws until the measured ratio falls in the bin
 
 
@@ -104,6 +105,7 @@ class ScaleBinnedPairs:
             max_perspective=c.max_perspective,
             max_shift=0.1,
             photometric=c.photometric,
+            max_noise=c.max_noise,
         )
         centre = ((c.size - 1) / 2, (c.size - 1) / 2)
         for t in range(c.tries):
