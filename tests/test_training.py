@@ -200,10 +200,14 @@ def test_synthetic_noise_follows_max_noise(tmp_path):
     assert s.max() <= 0.03 * 1.05 and s.mean() > 0.01
     s = stds(max_noise=0.2)
     assert s.max() <= 0.2 * 1.05 and s.mean() > 0.06  # uniform in [0, 0.2], a little clipped
+    # heavy noise on a fraction of the images: some views noisier than max_noise, most not
+    s = stds(heavy_noise_prob=0.3, heavy_noise=0.25)
+    assert s.max() <= 0.25 * 1.05 and 2 <= np.sum(s > 0.04) <= 30 and np.sum(s <= 0.0315) >= 18
     # the run config reaches the source, and a bad value names the key
     (tmp_path / "p.png").write_bytes(cv2_png(photo))
     cfg = load_config(REPO / "configs" / "tiny_smoke.json", [f'data.images=["{tmp_path}"]', "data.max_noise=0.2"])
     assert build_data(cfg).cfg.max_noise == 0.2
+    assert build_data(cfg.override(["data.heavy_noise_prob=0.3", "data.heavy_noise=0.25"])).cfg.heavy_noise_prob == 0.3
     with pytest.raises(ValueError, match="max_noise must be in"):
         build_data(cfg.override(["data.max_noise=-0.1"]))
 

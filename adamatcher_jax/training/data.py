@@ -29,6 +29,8 @@ class SyntheticConfig:
     max_shift: float = 0.25  # centre offset between the views, fraction of the smaller view
     photometric: bool = True
     max_noise: float = 0.03  # photometric: std of the additive Gaussian noise, uniform in [0, max_noise] per image
+    heavy_noise_prob: float = 0.0  # photometric: probability that an image's noise std is drawn in [0, heavy_noise] instead
+    heavy_noise: float = 0.0
     load_side: int = 720  # photos are downscaled so that their longest side is at most this
 
 
@@ -69,14 +71,17 @@ def _view(rng, center, side, size, max_rot, max_persp):
     return cv2.getPerspectiveTransform(out.astype(np.float32), quad.astype(np.float32)).astype(np.float64)
 
 
-def _photometric(rng, img, max_noise=0.03):
+def _photometric(rng, img, max_noise=0.03, heavy_prob=0.0, heavy=0.0):
     x = img.astype(np.float32) / 255.0
     x = x * rng.uniform(0.7, 1.3) + rng.uniform(-0.15, 0.15)
     x = np.clip(x, 0, 1) ** rng.uniform(0.7, 1.4)
     if rng.random() < 0.3:
         k = int(rng.choice([3, 5]))
         x = cv2.GaussianBlur(x, (k, k), 0)
-    x = x + rng.normal(0, rng.uniform(0, max_noise), x.shape).astype(np.float32)
+    top = max_noise
+    if heavy_prob > 0 and rng.random() < heavy_prob:  # no extra draw without heavy noise: the earlier stream
+        top = heavy
+    x = x + rng.normal(0, rng.uniform(0, top), x.shape).astype(np.float32)
     return np.clip(x, 0, 1).astype(np.float32)
 
 
@@ -106,7 +111,8 @@ def make_pair(photo: np.ndarray, rng: np.random.Generator, cfg: SyntheticConfig)
     H = np.linalg.inv(M1) @ M0  # image-0 pixel -> photo -> image-1 pixel
     H = H / H[2, 2]
     if cfg.photometric:
-        x0, x1 = _photometric(rng, im0, cfg.max_noise), _photometric(rng, im1, cfg.max_noise)
+        noise = (cfg.max_noise, cfg.heavy_noise_prob, cfg.heavy_noise)
+        x0, x1 = _photometric(rng, im0, *noise), _photometric(rng, im1, *noise)
     else:
         x0, x1 = im0.astype(np.float32) / 255, im1.astype(np.float32) / 255
     return {"image0": x0, "image1": x1, "valid0": v0, "valid1": v1, "H_0to1": H.astype(np.float32)}
@@ -118,8 +124,11 @@ class SyntheticPairs(grain.sources.RandomAccessDataSource if hasattr(grain.sourc
     def __init__(self, image_paths, cfg: SyntheticConfig = SyntheticConfig(), seed: int = 0, length: int = 10**9):
         if cfg.size % 32:
             raise ValueError(f"synthetic size must be a multiple of 32, got {cfg.size}")
-        if not 0 <= cfg.max_noise <= 1:
-            raise ValueError(f"synthetic max_noise must be in [0, 1] (std of the noise on [0, 1] images), got {cfg.max_noise}")
+        for key in ("max_noise", "heavy_noise", "heavy_noise_prob"):
+            if not 0 <= getattr(cfg, key) <= 1:
+                raise ValueError(
+                    f"synthetic {key} must be in [0, 1] (noise std on [0, 1] images, or a probability), got {getattr(cfg, key)}"
+                )
         self.paths = [Path(p) for p in image_paths]
         if not self.paths:
             raise ValueError("SyntheticPairs needs at least one image")

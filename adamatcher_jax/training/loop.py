@@ -85,6 +85,8 @@ def build_data(cfg: RunConfig, *, validation: bool = False):
         max_rotation=d.max_rotation,
         max_perspective=d.max_perspective,
         max_noise=d.max_noise,
+        heavy_noise_prob=d.heavy_noise_prob,
+        heavy_noise=d.heavy_noise,
     )
     if validation:
         folders = d.val_images or d.images

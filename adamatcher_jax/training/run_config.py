@@ -68,6 +68,8 @@ class DataSection:
     max_rotation: float = 30.0
     max_perspective: float = 0.3
     max_noise: float = 0.03  # synthetic: std of the photometric noise, uniform in [0, max_noise] per image
+    heavy_noise_prob: float = 0.0  # synthetic: probability of a noise std in [0, heavy_noise] instead
+    heavy_noise: float = 0.0
     seed: int = 0
     num_threads: int = 2
     val_images: str | tuple[str, ...] | None = None  # synthetic validation folders (default: images)
