@@ -125,7 +125,15 @@ def _real(models, root: Path, resize: int, overrides):
 
 
 def _table(rows_by_model: dict) -> str:
-    cols = ["precision@3px", "correct_per_pair", "matches_per_pair", "homography_acc@3px", "homography_acc@5px", "mean_reprojection_error"]
+    cols = [
+        "precision@3px",
+        "correct_per_pair",
+        "matches_per_pair",
+        "homography_acc@3px",
+        "homography_acc@5px",
+        "homography_auc@5px",
+        "mean_reprojection_error",
+    ]
     head = "| bin | pairs | model | " + " | ".join(cols) + " |\n|" + "---|" * (len(cols) + 3) + "\n"
     lines = []
     names = list(rows_by_model)

@@ -134,6 +134,8 @@ def test_scale_binned_pairs_are_deterministic_and_in_their_bins():
     rows = summarize(recs + [{"bin": 0, **pair_metrics(np.zeros((0, 2)), np.zeros((0, 2)), np.eye(3), (128, 128))}])
     assert [r["pairs"] for r in rows] == [3, 2, 2, 2]
     assert rows[0]["homography_acc@3px"] == pytest.approx(2 / 3) and rows[1]["homography_acc@5px"] == 1.0
+    # corner-error AUC: two exact pairs of three (the empty one fails), every pair of bin 1 exact
+    assert rows[0]["homography_auc@3px"] == pytest.approx(2 / 3, abs=0.03) and rows[1]["homography_auc@10px"] > 0.99
     assert rows[0]["correct_per_pair"] == pytest.approx(2 * len(g) / 3)
     assert scale_bin(0.9) is None and scale_bin(5.0) == 3 and scale_bin(1.5) == 1
 

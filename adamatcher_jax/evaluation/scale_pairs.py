@@ -147,6 +147,9 @@ def summarize(records, bins=SCALE_BINS) -> list[dict]:
                 "matches_per_pair": float(np.mean([r["matches"] for r in rs])) if rs else float("nan"),
                 "homography_acc@3px": float(np.mean(errs <= 3)) if rs else float("nan"),
                 "homography_acc@5px": float(np.mean(errs <= 5)) if rs else float("nan"),
+                # the corner-error AUC of the real-pair protocol: less tied to the proposal threshold
+                # than correct_per_pair (RANSAC keeps the best matches), finer than the accuracies
+                **{f"homography_{k}px": (v if rs else float("nan")) for k, v in metrics.error_auc(errs, (3, 5, 10)).items()},
                 "mean_reprojection_error": float(np.mean(reproj)) if len(reproj) else float("nan"),
             }
         )
