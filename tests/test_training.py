@@ -180,7 +180,8 @@ def test_homography_validation_of_the_bundled_model():
 def test_synthetic_noise_follows_max_noise(tmp_path):
     """`data.max_noise` sets the std of the photometric noise (uniform in [0, max_noise] per
     image): on a flat photo every other photometric change is a constant, so the std of a view is
-    its noise. The default keeps the stream of earlier runs (the same draws, 0.03)."""
+    its noise. (That the defaults draw the stream of earlier runs bit for bit was checked against
+    the previous code, docs/NOTES.md session 15; a golden hash would tie the test to one OpenCV.)"""
     from adamatcher_jax.training.data import make_pair
     from adamatcher_jax.training.loop import build_data
 
@@ -204,17 +205,11 @@ def test_synthetic_noise_follows_max_noise(tmp_path):
     s = stds(heavy_noise_prob=0.3, heavy_noise=0.25)
     assert s.max() <= 0.25 * 1.05 and 2 <= np.sum(s > 0.04) <= 30 and np.sum(s <= 0.0315) >= 18
     # the run config reaches the source, and a bad value names the key
-    (tmp_path / "p.png").write_bytes(cv2_png(photo))
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "p.png"), photo)
     cfg = load_config(REPO / "configs" / "tiny_smoke.json", [f'data.images=["{tmp_path}"]', "data.max_noise=0.2"])
     assert build_data(cfg).cfg.max_noise == 0.2
     assert build_data(cfg.override(["data.heavy_noise_prob=0.3", "data.heavy_noise=0.25"])).cfg.heavy_noise_prob == 0.3
     with pytest.raises(ValueError, match="max_noise must be in"):
         build_data(cfg.override(["data.max_noise=-0.1"]))
-
-
-def cv2_png(img):
-    import cv2
-
-    ok, buf = cv2.imencode(".png", img)
-    assert ok
-    return buf.tobytes()

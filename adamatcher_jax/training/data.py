@@ -71,16 +71,16 @@ def _view(rng, center, side, size, max_rot, max_persp):
     return cv2.getPerspectiveTransform(out.astype(np.float32), quad.astype(np.float32)).astype(np.float64)
 
 
-def _photometric(rng, img, max_noise=0.03, heavy_prob=0.0, heavy=0.0):
+def _photometric(rng, img, cfg: SyntheticConfig):
     x = img.astype(np.float32) / 255.0
     x = x * rng.uniform(0.7, 1.3) + rng.uniform(-0.15, 0.15)
     x = np.clip(x, 0, 1) ** rng.uniform(0.7, 1.4)
     if rng.random() < 0.3:
         k = int(rng.choice([3, 5]))
         x = cv2.GaussianBlur(x, (k, k), 0)
-    top = max_noise
-    if heavy_prob > 0 and rng.random() < heavy_prob:  # no extra draw without heavy noise: the earlier stream
-        top = heavy
+    top = cfg.max_noise
+    if cfg.heavy_noise_prob > 0 and rng.random() < cfg.heavy_noise_prob:  # no extra draw when off: the earlier stream
+        top = cfg.heavy_noise
     x = x + rng.normal(0, rng.uniform(0, top), x.shape).astype(np.float32)
     return np.clip(x, 0, 1).astype(np.float32)
 
@@ -111,8 +111,7 @@ def make_pair(photo: np.ndarray, rng: np.random.Generator, cfg: SyntheticConfig)
     H = np.linalg.inv(M1) @ M0  # image-0 pixel -> photo -> image-1 pixel
     H = H / H[2, 2]
     if cfg.photometric:
-        noise = (cfg.max_noise, cfg.heavy_noise_prob, cfg.heavy_noise)
-        x0, x1 = _photometric(rng, im0, *noise), _photometric(rng, im1, *noise)
+        x0, x1 = _photometric(rng, im0, cfg), _photometric(rng, im1, cfg)
     else:
         x0, x1 = im0.astype(np.float32) / 255, im1.astype(np.float32) / 255
     return {"image0": x0, "image1": x1, "valid0": v0, "valid1": v1, "H_0to1": H.astype(np.float32)}
