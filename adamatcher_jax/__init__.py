@@ -35,7 +35,7 @@ _WHERE = {
 
 _SUBMODULES = {
     "api", "bundled", "cli", "compile_cache", "config", "convert", "evaluation", "export", "geometry", "io", "losses",
-    "matcher", "matching", "nn", "supervision", "training", "types", "viz",
+    "matcher", "matching", "nn", "supervision", "training", "types", "viz", "xla_options",
 }  # fmt: skip
 
 __all__ = sorted(_WHERE)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
-from . import io
+from . import io, xla_options
 from .api import functional
 from .nn.model import AdaMatcher
 
@@ -91,9 +91,9 @@ class Matcher:
         self.cache_dir = compile_cache.enable() if compilation_cache else None
         self.model = model
         apply, self.variables = functional(model)
-        self._jit = jax.jit(apply)
+        self._jit = xla_options.jit(apply)
         batched, _ = functional(model, batch_axis="pairs")
-        self._jit_batch = jax.jit(jax.vmap(batched, in_axes=(None, 0, 0, 0, 0, 0, 0), axis_name="pairs"))
+        self._jit_batch = xla_options.jit(jax.vmap(batched, in_axes=(None, 0, 0, 0, 0, 0, 0), axis_name="pairs"))
         self._compiled: dict = {}
 
     @classmethod

@@ -30,6 +30,8 @@ SHARED = Path(os.environ.get("ADAMATCHER_SHARED", REPO.parent / "shared"))
 CASES = ["480x640", "640pad", "832pad"]
 sys.path.insert(0, str(REPO))
 
+from adamatcher_jax import xla_options  # noqa: E402 -- after the path setup
+
 
 def _inputs(case: str):
     import cv2
@@ -93,7 +95,7 @@ def _batched(model, variables, im0, im1, kw, batch: int, repeats: int) -> dict:
         "plain": (functional(model)[0], {}),
     }.items():
         t = time.perf_counter()
-        compiled = jax.jit(jax.vmap(apply, in_axes=axes, **vm_kw)).lower(variables, *args).compile()
+        compiled = xla_options.jit(jax.vmap(apply, in_axes=axes, **vm_kw)).lower(variables, *args).compile()
         res[f"{name}_compile_s"] = time.perf_counter() - t
         _, med, _ = _time(lambda c=compiled: c(variables, *args), repeats)
         res[f"{name}_ms_per_pair"] = med / batch
@@ -113,7 +115,7 @@ def run_case(case: str, repeats: int, batch: int | None = None) -> dict:
     apply, variables = functional(model)
     im0, im1, kw = _inputs(case)
     t = time.perf_counter()
-    compiled = jax.jit(apply).lower(variables, im0, im1, **kw).compile()
+    compiled = xla_options.jit(apply).lower(variables, im0, im1, **kw).compile()
     compile_s = time.perf_counter() - t
     out, med, times = _time(lambda: compiled(variables, im0, im1, **kw), repeats)
     res = {
@@ -129,6 +131,7 @@ def run_case(case: str, repeats: int, batch: int | None = None) -> dict:
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "device": str(jax.devices()[0]),
         "jax": jax.__version__,
+        "compiler_options": xla_options.compiler_options(),
     }
     if batch:
         res["batched"] = _batched(model, variables, im0, im1, kw, batch, repeats)

@@ -32,6 +32,8 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("ADAMATCHER_SHARED", REPO.parent / "shared"))
 sys.path.insert(0, str(REPO))
 
+from adamatcher_jax import xla_options  # noqa: E402 -- after the path setup
+
 
 def _weights(spec: str, step: int | None):
     name, _, path = spec.partition("=")
@@ -90,7 +92,7 @@ def _synthetic(models, pairs, overrides):
     out = {}
     for name, weights in models.items():
         apply, variables = functional(load_official(weights, overrides=overrides))
-        fn = jax.jit(apply)
+        fn = xla_options.jit(apply)
         recs = []
         for i in range(len(pairs)):
             p = pairs[i]

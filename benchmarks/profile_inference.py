@@ -28,6 +28,8 @@ SHARED = Path(os.environ.get("ADAMATCHER_SHARED", REPO.parent / "shared"))
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(HERE))
 
+from adamatcher_jax import xla_options  # noqa: E402 -- after the path setup
+
 STAGES = ("backbone", "interaction", "coarse", "fine", "assembly")
 
 
@@ -96,7 +98,7 @@ def profile_case(model, im0, im1, mask0, mask1, repeats: int) -> dict:
 
     def run(name, fn, *args):
         t = time.perf_counter()
-        compiled = jax.jit(fn).lower(state, *args).compile()
+        compiled = xla_options.jit(fn).lower(state, *args).compile()
         compile_s = time.perf_counter() - t
         value = jax.block_until_ready(compiled(state, *args))
         ms = _median_ms(lambda: compiled(state, *args), repeats)

@@ -34,6 +34,8 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("ADAMATCHER_SHARED", REPO.parent / "shared"))
 sys.path.insert(0, str(REPO))
 
+from adamatcher_jax import xla_options  # noqa: E402 -- after the path setup
+
 
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -151,6 +153,7 @@ def main(argv=None) -> int:
         "remat": a.remat,
         "parallel": "shard_map" if n_dev > 1 else None,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "compiler_options": xla_options.compiler_options(jax.default_backend()),
         "matmul_gflops": rate,
         "ms": {},
     }
@@ -211,15 +214,15 @@ def main(argv=None) -> int:
 
             return nnx.value_and_grad(loss)(nnx.merge(gd, p, r))
 
-        fwd = jax.jit(loss_of)
-        fwd_bwd = jax.jit(value_and_grads)
+        fwd = xla_options.jit(loss_of)
+        fwd_bwd = xla_options.jit(value_and_grads)
         res["ms"]["forward"] = _median_ms(lambda: fwd(params, rest, batch, key), a.repeats)
         res["ms"]["forward_backward"] = _median_ms(lambda: fwd_bwd(params, rest, batch, key), a.repeats)
         res["ms"]["backward"] = res["ms"]["forward_backward"] - res["ms"]["forward"]
         grads = nnx.state(fwd_bwd(params, rest, batch, key)[1], nnx.Param)
         import optax
 
-        @jax.jit
+        @xla_options.jit
         def opt(g, o, p):
             u, o = tx.update(g, o, p)
             return optax.apply_updates(p, u), o

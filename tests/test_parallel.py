@@ -77,12 +77,17 @@ def _run(body, tmp_path):
 
 
 def _check(r):
-    """Loss within 1e-5 relative; gradients within 1e-3 of max |grad| (reduction order; measured
-    ~2e-4); BatchNorm statistics (global-batch) within 1e-5. Compared through a plain SGD step:
-    after an Adam step, round-off-sized gradients would legitimately flip sign (+- lr)."""
+    """Loss within 1e-5 relative; gradients within 3e-3 of max |grad| (float32 reduction order);
+    BatchNorm statistics (global-batch) within 1e-5. Compared through a plain SGD step: after an
+    Adam step, round-off-sized gradients would legitimately flip sign (+- lr).
+    Measured (docs/NOTES.md, session 16): with XLA's YNNPACK reductions (its default) one device
+    and two agree to 6e-5; with the library's compile options (YNNPACK fusions off,
+    `adamatcher_jax.xla_options`) to 1.9e-3, largest in the backbone's convolution kernels, whose
+    gradients pass BatchNorm's batch statistics; the one-device step itself moves 7e-4 between
+    the two settings."""
     a, b = r["loss"]
     assert abs(a - b) <= 1e-5 * abs(a), r
-    assert r["grad_rel_diff"] <= 1e-3 and r["stats_abs_diff"] <= 1e-5, r
+    assert r["grad_rel_diff"] <= 3e-3 and r["stats_abs_diff"] <= 1e-5, r
 
 
 def test_shard_map_step_equals_single_device(tmp_path):

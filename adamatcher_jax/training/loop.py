@@ -18,6 +18,7 @@ import jax
 import numpy as np
 from flax import nnx
 
+from .. import xla_options
 from ..convert import save_npz
 from ..nn.model import AdaMatcher
 from ..progress import Progress
@@ -108,7 +109,7 @@ def validate(graphdef, state, pairs, max_matches: int = 512, threshold: float | 
     if threshold is not None:
         model.cfg = dataclasses.replace(model.cfg, inference_conf_threshold=float(threshold))
     apply, variables = functional(model)
-    fn = jax.jit(apply)
+    fn = xla_options.jit(apply)
     precs, errs, nums = [], [], []
     for i in range(len(pairs)):
         p = pairs[i]

@@ -23,6 +23,7 @@ from flax import nnx
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from .. import xla_options
 from .forward import training_loss
 
 
@@ -194,14 +195,14 @@ def compiled_step(graphdef, tx, mesh=None, *, mode: str = "shard_map", axis: str
     """
     donate_args = (0,) if donate else ()
     if mesh is None:
-        return jax.jit(make_train_step(graphdef, tx, **step_kw), donate_argnums=donate_args)
+        return xla_options.jit(make_train_step(graphdef, tx, **step_kw), donate_argnums=donate_args)
     if mode == "shard_map":
         smap, kw = _shard_map()
         fn = smap(
             make_train_step(graphdef, tx, axis_name=axis, **step_kw), mesh=mesh, in_specs=(P(), P(axis), P()), out_specs=(P(), P()), **kw
         )
-        return jax.jit(fn, donate_argnums=donate_args)
-    if mode == "pmap":
+        return xla_options.jit(fn, platform=mesh.devices.flat[0].platform, donate_argnums=donate_args)
+    if mode == "pmap":  # (jax.pmap takes no compiler options: adamatcher_jax.xla_options)
         return jax.pmap(
             make_train_step(graphdef, tx, axis_name=axis, **step_kw), axis_name=axis, in_axes=(0, 0, None), donate_argnums=donate_args
         )

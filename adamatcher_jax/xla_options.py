@@ -1,0 +1,69 @@
+"""XLA compile options the library's jitted functions use (on by default, CPU only).
+
+XLA:CPU offloads some fusions to its YNNPACK library (`--xla_cpu_experimental_ynn_fusion_type`).
+On this model one of them is pathological: the reverse pass of the softmax over the [L0, L1]
+coarse matrices becomes a YNN fusion that runs a reduction inside an element-wise loop, 10 s of a
+12 s training step at 512x512 (L = 4096) on a 2-core CPU, and the forward pass is slower with
+the fusions too. Turning the YNN fusions off (the option set to the empty list) made, on that
+machine (docs/NOTES.md, session 16): the tiny training step 5.3x faster at 512 px, 1.17x at 384,
+1.08x at 256, and the outdoor forward pass 1.18x faster at 480x640, with less memory. Only the
+order of a few float32 reductions changes (the parity tests hold).
+
+* `compiler_options(platform)`: the dict for `jax.jit(..., compiler_options=...)` -- empty off
+  the CPU, when the installed XLA has no such option, when `XLA_FLAGS` already sets it (the
+  user's choice wins), or with the opt-out `ADAMATCHER_JAX_YNN_FUSIONS=1`.
+* `jit(fn, **kw)`: `jax.jit` with those options for the default backend. `Matcher`, the
+  training step and the evaluation use it; pass the same options when you jit
+  `adamatcher_jax.functional(...)`'s `apply` yourself:
+  `jax.jit(apply, compiler_options=adamatcher_jax.xla_options.compiler_options())`.
+* Not covered: `jax.pmap` (no compiler options; set `XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=`
+  before jax starts) and exported artifacts (compiled by the process that loads them, with its
+  own flags).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+OPTION = "xla_cpu_experimental_ynn_fusion_type"
+OPT_OUT = "ADAMATCHER_JAX_YNN_FUSIONS"
+CPU_OPTIONS = {OPTION: ""}  # the empty list: no YNNPACK library fusions
+
+
+def opted_out() -> bool:
+    return os.environ.get(OPT_OUT, "").strip().lower() not in ("", "0", "false", "no")
+
+
+@functools.cache
+def _supported() -> bool:
+    """Whether the installed XLA knows the option (it raises INVALID_ARGUMENT otherwise)."""
+    import jax
+
+    try:
+        x = jax.device_put(1.0, jax.local_devices(backend="cpu")[0])
+        jax.jit(lambda x: x + 1, compiler_options=CPU_OPTIONS).lower(x).compile()
+    except Exception:  # noqa: BLE001 -- older jaxlib: unknown option / no compiler_options
+        return False
+    return True
+
+
+def compiler_options(platform: str | None = None) -> dict:
+    """Compile options for a jitted function of this library on `platform` (default backend)."""
+    if opted_out() or OPTION in os.environ.get("XLA_FLAGS", ""):
+        return {}
+    if platform is None:
+        import jax
+
+        platform = jax.default_backend()
+    if platform != "cpu" or not _supported():
+        return {}
+    return dict(CPU_OPTIONS)
+
+
+def jit(fn, *, platform: str | None = None, **kw):
+    """`jax.jit(fn, **kw)` with `compiler_options(platform)`."""
+    import jax
+
+    opts = compiler_options(platform)
+    return jax.jit(fn, compiler_options=opts, **kw) if opts else jax.jit(fn, **kw)

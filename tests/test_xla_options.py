@@ -1,0 +1,79 @@
+"""The library's XLA compile options (adamatcher_jax.xla_options): YNNPACK fusions off on CPU."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+from flax import nnx
+
+from adamatcher_jax import io, xla_options
+from adamatcher_jax.api import functional
+from adamatcher_jax.config import tiny
+from adamatcher_jax.matcher import Matcher
+from adamatcher_jax.nn.model import AdaMatcher
+
+
+def test_options_follow_platform_opt_out_and_user_flags(monkeypatch):
+    monkeypatch.delenv(xla_options.OPT_OUT, raising=False)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=0")
+    assert xla_options.compiler_options("cpu") == {xla_options.OPTION: ""}
+    assert xla_options.compiler_options("gpu") == {}
+    monkeypatch.setenv(xla_options.OPT_OUT, "1")
+    assert xla_options.compiler_options("cpu") == {}
+    monkeypatch.setenv(xla_options.OPT_OUT, "0")
+    assert xla_options.compiler_options("cpu") == {xla_options.OPTION: ""}
+    monkeypatch.setenv("XLA_FLAGS", f"--{xla_options.OPTION}=LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT")
+    assert xla_options.compiler_options("cpu") == {}  # the user's own setting wins
+
+
+@pytest.fixture(scope="module")
+def model():
+    return AdaMatcher(tiny(max_matches=32, fine_chunk=16), rngs=nnx.Rngs(0))
+
+
+def test_matcher_compiles_without_ynn_fusions(model):
+    rng = np.random.default_rng(0)
+    img = (rng.random((64, 64, 3)) * 255).astype(np.uint8)
+    p = io.prepare(img, None, square=True)
+    m = Matcher(model, compilation_cache=False)
+    ours = m.compile(p, p).as_text()
+    apply, variables = functional(model)
+    args = (p.image, p.image, p.mask, p.mask, p.scale, p.scale)
+    plain = jax.jit(apply).lower(variables, *args).compile().as_text()
+    assert "__ynn_fusion" in plain  # XLA's default offloads to YNNPACK: the check below can fail
+    assert "__ynn_fusion" not in ours
+    out_ours = m.compile(p, p)(m.variables, *args)
+    out_plain = jax.jit(apply)(variables, *args)
+    np.testing.assert_array_equal(np.asarray(out_ours.valid), np.asarray(out_plain.valid))
+    v = np.asarray(out_ours.valid)
+    np.testing.assert_allclose(np.asarray(out_ours.keypoints1)[v], np.asarray(out_plain.keypoints1)[v], atol=1e-3)
+
+
+def test_training_step_and_validation_jit_through_the_options(model, monkeypatch):
+    """compiled_step (one device and shard_map) and the loop's validation use xla_options.jit."""
+    from adamatcher_jax.training import loop, step
+
+    seen = []
+    real = xla_options.jit
+
+    def spy(fn, **kw):
+        seen.append(kw.get("platform", "default"))
+        return real(fn, **kw)
+
+    monkeypatch.setattr(xla_options, "jit", spy)
+    tx = step.make_optimizer(step.OptimConfig(lr=1e-3, warmup_steps=0))
+    gd, state = step.init_state(model, tx)
+    step.compiled_step(gd, tx, None)
+    step.compiled_step(gd, tx, step.data_mesh(jax.devices()[:1]), mode="shard_map")
+    assert seen == ["default", "cpu"]
+
+    class Stop(Exception):
+        pass
+
+    def stop(fn, **kw):
+        raise Stop
+
+    monkeypatch.setattr(xla_options, "jit", stop)
+    with pytest.raises(Stop):
+        loop.validate(gd, state, [])
