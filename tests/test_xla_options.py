@@ -41,7 +41,8 @@ def test_matcher_compiles_without_ynn_fusions(model):
     apply, variables = functional(model)
     args = (p.image, p.image, p.mask, p.mask, p.scale, p.scale)
     plain = jax.jit(apply).lower(variables, *args).compile().as_text()
-    assert "__ynn_fusion" in plain  # XLA's default offloads to YNNPACK: the check below can fail
+    if "__ynn_fusion" not in plain:  # an XLA whose defaults offload nothing to YNNPACK
+        pytest.skip("this XLA's default compile has no YNNPACK fusions: nothing to compare")
     assert "__ynn_fusion" not in ours
     out_ours = m.compile(p, p)(m.variables, *args)
     out_plain = jax.jit(apply)(variables, *args)
