@@ -74,3 +74,19 @@ def test_plot_training_joins_stages_and_dev_checkpoints(tmp_path):
     (tmp_path / "bad.jsonl").write_text("{not json\n")
     with pytest.raises(SystemExit, match="line 1 is not JSON"):
         mod.main([str(tmp_path / "bad.jsonl"), str(out)])
+
+
+def test_conv_weight_grad_forms_equal_autodiff(tmp_path):
+    """benchmarks/conv_weight_grad.py: every hand-written weight gradient is the autodiff one."""
+    mod = _load("conv_weight_grad")
+    out = tmp_path / "w.json"
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert mod.main(["--shapes", "2x12x5x7,1x7x3x4", "--repeats", "1", "--output", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["shape"] for r in rows] == [[2, 12, 12, 5, 7], [1, 7, 7, 3, 4]]
+    for r in rows:
+        assert r["forward_ms"] > 0 and r["autodiff_ms"] > 0 and set(r["forms"]) == {"swapped_conv", "taps", "row_stack", "im2col"}
+        for name, f in r["forms"].items():
+            assert f["ms"] > 0 and f["max_rel_diff"] < 1e-5, (r["shape"], name)
+    with pytest.raises(SystemExit), contextlib.redirect_stderr(io.StringIO()):
+        mod.main(["--shapes", "4x32x8"])
