@@ -157,9 +157,10 @@ def test_training_starts_from_given_weights(tmp_path):
 
 
 def test_homography_validation_of_the_bundled_model():
-    """Validation on held-out synthetic pairs reports sane figures for the bundled model (measured
-    precision@3px 0.33 with 20 matches per pair on these 6 pairs for the first stage at step 5500
-    with the official 0.5 threshold; the shipped config's 0.2 gives more matches)."""
+    """Validation on held-out synthetic pairs reports sane figures for the bundled model, at the
+    512 px of its last training stage (measured on these 6 pairs with its saved 0.2 threshold:
+    precision@3px 0.27 with 600 matches per pair; 0.12 at 256 px, below the sizes it now works
+    at; the first stage at step 5500 gave 0.33 with 20 matches at 256 px and the official 0.5)."""
     from adamatcher_jax.bundled import DEFAULT_MODEL
     from adamatcher_jax.convert import load_official
     from adamatcher_jax.training.loop import validate
@@ -167,7 +168,7 @@ def test_homography_validation_of_the_bundled_model():
     if not DEFAULT_MODEL.exists():
         pytest.skip("no bundled default model in this checkout")
     gd, params, rest = nnx.split(load_official(DEFAULT_MODEL), nnx.Param, ...)
-    pairs = SyntheticPairs(list_images(require(DATA / "natural")), SyntheticConfig(), seed=12345, length=6)
+    pairs = SyntheticPairs(list_images(require(DATA / "natural")), SyntheticConfig(size=512), seed=12345, length=6)
     v = validate(gd, type("S", (), {"params": params, "rest": rest}), pairs)
     assert set(v) == {"precision@3px", "homography_acc@3px", "homography_acc@5px", "matches"}
     assert v["matches"] > 5 and 0.15 < v["precision@3px"] <= 1.0
