@@ -18,7 +18,6 @@ import argparse
 import json
 import math
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -26,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 from adamatcher_jax import xla_options  # noqa: E402 -- after the path setup
 
 HIGHEST = jax.lax.Precision.HIGHEST
@@ -80,14 +80,11 @@ FORMS = {"swapped_conv": wg_swapped_conv, "taps": wg_taps, "row_stack": wg_row_s
 
 
 def time_ms(fn, args, repeats):
+    """(median ms, result) of `fn(*args)` jitted with the library's compiler options."""
+    from train_throughput import _median_ms  # the benchmarks' shared timer
+
     f = jax.jit(fn, compiler_options=xla_options.compiler_options())
-    out = f(*args).block_until_ready()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        f(*args).block_until_ready()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts) * 1e3), out
+    return _median_ms(lambda: f(*args), repeats), f(*args)
 
 
 def _shapes(v: str) -> list[tuple[int, ...]]:
