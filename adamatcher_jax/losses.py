@@ -71,6 +71,118 @@ def matching_loss(p0, p1, gt: GroundTruth, mask0_d8, mask1_d8):
     return jax.lax.cond(gt.num1 > gt.num0, dir1, dir0), (gt.num1 > gt.num0).astype(jnp.int32)
 
 
+# --- the matching term from the logits: one fused pass forward and two backward ---
+#
+# `matching_loss` on P1 / P0 is the official formulation and the reference. Differentiated as written
+# (a `lax.cond` over the two directions, the focal loss's intermediates and both softmaxes' reverse
+# passes), XLA:CPU keeps about a dozen [L0, L1] residuals and runs some twenty element-wise passes
+# over [L0, L1] (about 2.5 s of a 3.2 s backward at 640x640 for the tiny preset). The same value and
+# gradient are computed here from the similarity logits with a custom VJP: the forward recomputes the
+# chosen direction's softmax inside its reduction, the reverse pass recomputes it twice (the row /
+# column dot product and the logit gradient), and only the logits and per-row / per-column max and
+# sum are kept. Exact in real arithmetic; float32 reduction order differs (tested against autodiff
+# of `matching_loss`).
+
+
+def _focal_dense_parts(sim, axis: int, target, valid, w0, w1, mx, z):
+    """p = softmax(sim, axis) from its max / sum, the positive mask (index along `axis` equals the
+    target of the other axis' cell) and the weights, broadcast to [L0, L1]."""
+    p = jnp.exp(sim - mx) / z
+    if axis == 0:
+        pos = (jnp.arange(sim.shape[0])[:, None] == target[None, :]) & valid[None, :]
+    else:
+        pos = (jnp.arange(sim.shape[1])[None, :] == target[:, None]) & valid[:, None]
+    w = w0[:, None] * w1[None, :]
+    return p, pos, w
+
+
+_EPS = 1e-6
+
+
+def _focal_terms(x, alpha, gamma):
+    lp = -alpha * (1.0 - x) ** gamma * jnp.log(x)
+    ln = -(1.0 - alpha) * x**gamma * jnp.log(1.0 - x)
+    return lp, ln
+
+
+def _softmax_focal_fwd_axis(sim, axis, target, valid, w0, w1, alpha, gamma):
+    mx = jax.lax.stop_gradient(jnp.max(sim, axis=axis, keepdims=True))
+    z = jnp.sum(jnp.exp(sim - mx), axis=axis, keepdims=True)
+    p, pos, w = _focal_dense_parts(sim, axis, target, valid, w0, w1, mx, z)
+    lp, ln = _focal_terms(jnp.clip(p, _EPS, 1.0 - _EPS), alpha, gamma)
+    s_pos = jnp.sum(jnp.where(pos, lp * w, 0.0))
+    s_neg = jnp.sum(jnp.where(pos, 0.0, ln * w))
+    n_pos = jnp.sum(valid & (target >= 0) & (target < sim.shape[axis]))  # = jnp.sum(pos), one per valid cell
+    return s_pos, s_neg, n_pos, mx, z
+
+
+def _softmax_focal_bwd_axis(sim, axis, target, valid, w0, w1, alpha, gamma, mx, z, g_pos, g_neg):
+    p, pos, w = _focal_dense_parts(sim, axis, target, valid, w0, w1, mx, z)
+    x = jnp.clip(p, _EPS, 1.0 - _EPS)
+    lx, l1x = jnp.log(x), jnp.log(1.0 - x)
+    d_lp = -alpha * ((1.0 - x) ** gamma / x - gamma * (1.0 - x) ** (gamma - 1.0) * lx)
+    d_ln = -(1.0 - alpha) * (gamma * x ** (gamma - 1.0) * l1x - x**gamma / (1.0 - x))
+    inside = (p > _EPS) & (p < 1.0 - _EPS)
+    gx = jnp.where(inside, jnp.where(pos, g_pos * d_lp, g_neg * d_ln) * w, 0.0)
+    return p * (gx - jnp.sum(gx * p, axis=axis, keepdims=True))
+
+
+@jax.custom_vjp
+def softmax_focal_sums(sim, d1, target1, valid1, target0, valid0, w0, w1):
+    """Sums of the weighted focal terms of the chosen direction's softmax of `sim` [L0, L1].
+
+    d1: direction 1 (softmax over axis 0, P1; positives at (target1[j], j) for valid1[j]) or 0
+    (softmax over axis 1, P0 transposed; positives at (i, target0[i]) for valid0[i]);
+    w0 [L0], w1 [L1]: cell weights (their products weigh every element).
+    Returns (sum over positives, sum over negatives, number of positives), alpha 0.25, gamma 2.
+    """
+    return _softmax_focal_fwd(sim, d1, target1, valid1, target0, valid0, w0, w1)[0]
+
+
+def _softmax_focal_fwd(sim, d1, target1, valid1, target0, valid0, w0, w1):
+    L0, L1 = sim.shape
+
+    def dir1():
+        s_pos, s_neg, n, mx, z = _softmax_focal_fwd_axis(sim, 0, target1, valid1, w0, w1, ALPHA, GAMMA)
+        return s_pos, s_neg, n, mx, z, jnp.zeros((L0, 1), sim.dtype), jnp.ones((L0, 1), sim.dtype)
+
+    def dir0():
+        s_pos, s_neg, n, mx, z = _softmax_focal_fwd_axis(sim, 1, target0, valid0, w0, w1, ALPHA, GAMMA)
+        return s_pos, s_neg, n, jnp.zeros((1, L1), sim.dtype), jnp.ones((1, L1), sim.dtype), mx, z
+
+    s_pos, s_neg, n, mx1, z1, mx0, z0 = jax.lax.cond(d1, dir1, dir0)
+    return (s_pos, s_neg, n), (sim, d1, target1, valid1, target0, valid0, w0, w1, mx1, z1, mx0, z0)
+
+
+def _softmax_focal_bwd(res, g):
+    sim, d1, target1, valid1, target0, valid0, w0, w1, mx1, z1, mx0, z0 = res
+    g_pos, g_neg, _ = g
+    ds = jax.lax.cond(
+        d1,
+        lambda: _softmax_focal_bwd_axis(sim, 0, target1, valid1, w0, w1, ALPHA, GAMMA, mx1, z1, g_pos, g_neg),
+        lambda: _softmax_focal_bwd_axis(sim, 1, target0, valid0, w0, w1, ALPHA, GAMMA, mx0, z0, g_pos, g_neg),
+    )
+    return ds, None, None, None, None, None, None, None
+
+
+softmax_focal_sums.defvjp(_softmax_focal_fwd, _softmax_focal_bwd)
+
+
+def matching_loss_from_logits(sim, gt: GroundTruth, mask0_d8, mask1_d8):
+    """`matching_loss` from the similarity logits sim [L0, L1] (P1 = softmax over axis 0, P0 =
+    softmax over axis 1, transposed): same value and gradient, computed by `softmax_focal_sums`."""
+    c = gt.coarse
+    m0 = jnp.asarray(mask0_d8, jnp.float32).reshape(-1)
+    m1 = jnp.asarray(mask1_d8, jnp.float32).reshape(-1)
+    d1 = gt.num1 > gt.num0
+    s_pos, s_neg, n_pos = softmax_focal_sums(sim, d1, c.target1, c.valid1, c.target0, c.valid0, m0, m1)
+    n_neg = sim.size - n_pos
+    mp = s_pos / jnp.maximum(n_pos, 1).astype(sim.dtype)
+    mn = s_neg / jnp.maximum(n_neg, 1).astype(sim.dtype)
+    loss = jnp.where((n_pos > 0) & (n_neg > 0), mp + mn, jnp.where(n_pos > 0, mp, mn))
+    return loss, d1.astype(jnp.int32)
+
+
 class FineRows(NamedTuple):
     """Fine-stage rows of one pair (all in the fine direction).
 
@@ -123,6 +235,9 @@ class LossInputs(NamedTuple):
     cas0 [h0, w0], cas1: co-visibility probabilities; p0 [L1, L0], p1 [L0, L1]: coarse softmaxes;
     rows: the fine rows (training matches); has_patches []: both images have a (predicted or GT)
     co-visible patch -- otherwise the total is L_cas alone (weight 1), as official.
+    sim [L0, L1] (optional): the similarity logits p0 / p1 are the softmaxes of. When given,
+    `adamatcher_loss` computes its matching term from them (`matching_loss_from_logits`: same
+    value, a much cheaper reverse pass); p0 / p1 are then not read by it.
     """
 
     cas0: jax.Array
@@ -131,6 +246,7 @@ class LossInputs(NamedTuple):
     p1: jax.Array
     rows: FineRows
     has_patches: jax.Array
+    sim: jax.Array | None = None
 
 
 def adamatcher_loss(pred: LossInputs, gt: GroundTruth, mask0_d8=None, mask1_d8=None, scale0=None, scale1=None):
@@ -143,7 +259,10 @@ def adamatcher_loss(pred: LossInputs, gt: GroundTruth, mask0_d8=None, mask1_d8=N
     """
 
     def matching(p0, p1, m0, m1):
-        l_m, m_dir = matching_loss(p0, p1, gt, m0, m1)
+        if pred.sim is not None:
+            l_m, m_dir = matching_loss_from_logits(pred.sim, gt, m0, m1)
+        else:
+            l_m, m_dir = matching_loss(p0, p1, gt, m0, m1)
         return l_m, m_dir, {}
 
     return _pair_loss(pred, gt, (mask0_d8, mask1_d8), (scale0, scale1), matching, gate_on_patches=True)
@@ -153,7 +272,7 @@ def _pair_loss(pred: LossInputs, gt: GroundTruth, masks, scales, matching, *, ga
     """The total and terms of one pair: co-visibility terms, `matching(p0, p1, m0, m1) -> (loss,
     direction, extra terms)` and the refinement loss. gate_on_patches: without a co-visible patch
     in both images the total is L_cas alone (official)."""
-    cas0, cas1, p0, p1, rows, has_patches = pred
+    cas0, cas1, p0, p1, rows, has_patches = pred.cas0, pred.cas1, pred.p0, pred.p1, pred.rows, pred.has_patches
     h0, w0 = cas0.shape
     h1, w1 = cas1.shape
     m0 = jnp.ones((h0, w0), bool) if masks[0] is None else jnp.asarray(masks[0], bool)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from adamatcher_jax import geometry as G
-from adamatcher_jax.losses import FineRows, LossInputs, adamatcher_loss, focal
+from adamatcher_jax.losses import FineRows, LossInputs, adamatcher_loss, focal, matching_loss, matching_loss_from_logits
 from adamatcher_jax.supervision import DepthView, depth_ground_truth, homography_ground_truth
 
 S = 128  # image side: 16x16 cells, 4x4 patches
@@ -160,3 +160,68 @@ def test_focal_means_are_separate():
     np.testing.assert_allclose(float(focal(x, pos, jnp.zeros(4, bool))), float(lp.mean()), rtol=1e-6)
     w = jnp.array([1.0, 0.0, 1.0, 1.0])  # weight-0 entries stay in the denominator
     np.testing.assert_allclose(float(focal(x, pos, ~pos, w)), float(lp[0] / 2 + ln.mean()), rtol=1e-6)
+
+
+def _matching_reference(sim, gt, m0, m1):
+    """The official formulation: focal loss on P0 / P1, the softmaxes of the logits."""
+    return matching_loss(jax.nn.softmax(sim, axis=1).T, jax.nn.softmax(sim, axis=0), gt, m0, m1)[0]
+
+
+@pytest.mark.parametrize("direction", [1, 0])
+@pytest.mark.parametrize("sharpness", [4.0, 40.0])
+def test_matching_loss_from_logits_equals_the_softmax_formulation(direction, sharpness):
+    """The custom-VJP matching term (training's) against autodiff of `matching_loss`: value and
+    gradient, either direction, unequal L0 / L1, padded cells, and logits sharp enough that many
+    probabilities hit the focal loss's clamp (zero gradient there)."""
+    s0, s1 = (128, 96), (96, 128)
+    gt = homography_ground_truth(np.array([[1.3, 0.05, 4], [0.02, 1.25, 6], [0, 0, 1]]), s0, s1)
+    assert int(gt.num1) > int(gt.num0) > 0
+    if direction == 0:
+        gt = gt._replace(num0=gt.num1 + 1)
+    l0, l1 = s0[0] * s0[1] // 64, s1[0] * s1[1] // 64
+    sim = jnp.asarray(np.random.default_rng(direction).normal(size=(l0, l1)).astype(np.float32) * sharpness)
+    m0 = np.ones((s0[0] // 8, s0[1] // 8), bool)
+    m0[-2:] = False
+    m1 = np.ones((s1[0] // 8, s1[1] // 8), bool)
+    m1[:, -1] = False
+    ref, g_ref = jax.value_and_grad(_matching_reference)(sim, gt, m0, m1)
+    (val, d), g = jax.jit(jax.value_and_grad(lambda x: matching_loss_from_logits(x, gt, m0, m1), has_aux=True))(sim)
+    assert int(d) == direction
+    if sharpness > 10:  # the clamp is exercised
+        assert float(jnp.mean(jax.nn.softmax(sim, axis=1 - direction) < 1e-6)) > 0.5
+    np.testing.assert_allclose(float(val), float(ref), rtol=1e-6)
+    scale = float(jnp.abs(g_ref).max())
+    assert scale > 0
+    # At sharpness 40 the gradient is ill-conditioned (d/dx of the clamped log near 1 is ~1e6):
+    # both float32 forms are ~7e-4 x scale from a float64 autodiff, the fused one no farther.
+    tol = 1e-5 if sharpness < 10 else 2e-3
+    np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), atol=tol * scale, rtol=0)
+
+
+def test_matching_loss_from_logits_without_positives():
+    """No ground-truth match: only the negatives' mean counts (as `focal`), and the gradient is finite."""
+    gt = homography_ground_truth(np.array([[1.0, 0, 5000], [0, 1, 0], [0, 0, 1]]), (S, S), (S, S))
+    assert int(gt.num0) == int(gt.num1) == 0
+    n = (S // 8) ** 2
+    sim = jnp.asarray(np.random.default_rng(3).normal(size=(n, n)).astype(np.float32))
+    m = np.ones((S // 8, S // 8), bool)
+    ref, g_ref = jax.value_and_grad(_matching_reference)(sim, gt, m, m)
+    val, g = jax.value_and_grad(lambda x: matching_loss_from_logits(x, gt, m, m)[0])(sim)
+    np.testing.assert_allclose(float(val), float(ref), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), atol=1e-5 * float(jnp.abs(g_ref).max()), rtol=0)
+
+
+def test_adamatcher_loss_reads_the_logits_when_given():
+    """`LossInputs(sim=...)` changes how the matching term is computed, not any term's value; p0 /
+    p1 are then not read (garbage there changes nothing)."""
+    K, T, depth0, depth1, _ = _plane_scene()
+    gt = depth_ground_truth((S, S), (S, S), DepthView(depth0, K), DepthView(depth1, K), T)
+    cas0, cas1, _, _, rows = _random_loss_inputs(gt)
+    n = (S // 8) ** 2
+    sim = jnp.asarray(np.random.default_rng(5).normal(size=(n, n)).astype(np.float32) * 3)
+    p0, p1 = jax.nn.softmax(sim, axis=1).T, jax.nn.softmax(sim, axis=0)
+    _, ref = adamatcher_loss(LossInputs(cas0, cas1, p0, p1, rows, True), gt)
+    _, new = adamatcher_loss(LossInputs(cas0, cas1, p0 * 0 + 0.5, p1 * 0 + 0.5, rows, True, sim=sim), gt)
+    assert float(ref["matching"]) > 0
+    for k in ref:
+        np.testing.assert_allclose(float(new[k]), float(ref[k]), rtol=1e-6, err_msg=k)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from adamatcher_jax.losses import FineRows, LossInputs, adamatcher_loss
+from adamatcher_jax.losses import FineRows, LossInputs, adamatcher_loss, matching_loss_from_logits
 from adamatcher_jax.supervision import DepthView, GroundTruth, LevelMatches, conf_matrix0, conf_matrix1, depth_ground_truth
 
 from .conftest import REFERENCE, require
@@ -155,3 +155,21 @@ def test_loss_terms_with_our_ground_truth(computed, case):
     lz = load(f"loss_{case}")
     for variant in ("", "soft."):
         check_terms(fixture_loss(z, lz, gt, variant), lz, variant, rtol=2e-5)
+
+
+@pytest.mark.parametrize("case", LOSS_CASES)
+def test_matching_term_from_logits_equals_official(case):
+    """The training path's matching term (`matching_loss_from_logits`, custom VJP) on logits whose
+    softmax in the fixture's direction is the captured official probability matrix."""
+    z = load(f"supervision_{case}")
+    lz = load(f"loss_{case}")
+    gt = gt_from_fixture(z)
+    d1 = int(gt.num1) > int(gt.num0)
+    p = lz["out.mask1_scores"][0] if d1 else lz["out.mask0_scores"][0].T  # [L0, L1]
+    sim = np.log(np.maximum(p, 1e-30))
+    padded = "input.mask0_d8" in z
+    m0 = z["input.mask0_d8"][0] if padded else np.ones(p.shape[0], bool)
+    m1 = z["input.mask1_d8"][0] if padded else np.ones(p.shape[1], bool)
+    loss, direction = matching_loss_from_logits(sim, gt, m0, m1)
+    assert int(direction) == int(d1)
+    np.testing.assert_allclose(float(loss), float(lz["loss.matching_per_element"][0]), rtol=1e-5)
