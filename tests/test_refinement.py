@@ -129,6 +129,43 @@ def test_pointwise_conv_equals_the_convolution(stride):
     )
 
 
+@pytest.mark.parametrize("k,size", [(7, (18, 23)), (3, (17, 12)), (3, (32, 32))])
+def test_strided_conv_forward_is_the_convolution_and_its_weight_gradient_matches(k, size):
+    """Stride-2 k x k convolutions (`layers.strided_conv`, the stem and the ResNet blocks' first
+    convolutions): forward bitwise XLA's convolution; the weight gradient taken through the
+    space-to-depth form equals autodiff's to float32 rounding, odd sizes included; the input
+    gradient is XLA's; other strides / paddings are passed through."""
+    from jax import lax
+
+    from adamatcher_jax.nn.layers import conv, strided_conv
+
+    rng = np.random.default_rng(k)
+    x = jnp.asarray(rng.normal(size=(2, *size, 3)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(k, k, 3, 8)), jnp.float32)
+    dn = lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
+    p = k // 2
+    args = ((2, 2), ((p, p), (p, p)))
+
+    def f(cv):
+        return lambda x, w: jnp.sum(jnp.sin(cv(x, w, *args, dimension_numbers=dn, precision="highest")))
+
+    ref = lax.conv_general_dilated(x, w, *args, dimension_numbers=dn, precision="highest")
+    np.testing.assert_array_equal(strided_conv(x, w, *args, dimension_numbers=dn, precision="highest"), ref)
+    gx, gw = jax.jit(jax.grad(f(strided_conv), (0, 1)))(x, w)
+    rx, rw = jax.grad(f(lax.conv_general_dilated), (0, 1))(x, w)
+    np.testing.assert_allclose(gx, rx, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(gw, rw, rtol=0, atol=1e-5 * float(jnp.abs(rw).max()))
+    assert float(jnp.abs(rw).max()) > 0
+    for other in (((1, 1), ((p, p), (p, p))), ((2, 2), ((p, p + 1), (p, p)))):
+        np.testing.assert_array_equal(
+            strided_conv(x, w, *other, dimension_numbers=dn), lax.conv_general_dilated(x, w, *other, dimension_numbers=dn)
+        )
+    from flax import nnx
+
+    assert conv(3, 8, k, 2, rngs=nnx.Rngs(0)).conv_general_dilated is strided_conv
+    assert conv(3, 8, k, 1, rngs=nnx.Rngs(0)).conv_general_dilated is lax.conv_general_dilated
+
+
 def _group_norm_reference(x, scale, bias, groups, mask, eps=1e-5):
     """torch.nn.GroupNorm's two-pass statistics in float64, restricted to the mask's positions."""
     x = np.asarray(x, np.float64)

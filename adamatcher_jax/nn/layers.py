@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import functools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
@@ -34,7 +36,7 @@ def conv(cin: int, cout: int, k: int, stride: int = 1, *, bias: bool = False, rn
     """PyTorch-style Conv2d (symmetric zero padding k//2) on NHWC tensors; 1x1 convolutions run
     as matmuls (`pointwise_conv`)."""
     p = k // 2
-    kw = {"conv_general_dilated": pointwise_conv} if k == 1 else {}
+    kw = {"conv_general_dilated": pointwise_conv} if k == 1 else {"conv_general_dilated": strided_conv} if stride == 2 else {}
     return nnx.Conv(cin, cout, (k, k), strides=stride, padding=((p, p), (p, p)), use_bias=bias, dtype=_COMPUTE.get(), rngs=rngs, **kw)
 
 
@@ -73,6 +75,112 @@ def pointwise_conv(
     sy, sx = window_strides
     x = lhs[:, ::sy, ::sx] if (sy, sx) != (1, 1) else lhs
     return lax.dot_general(x, rhs[0, 0], (((3,), (0,)), ((), ())), precision=precision, preferred_element_type=preferred_element_type)
+
+
+def _space_to_depth_conv(x, w, padding, precision, preferred_element_type):
+    """A stride-2 k x k convolution (k odd, symmetric zero padding p) of x [N, H, W, C] as a
+    stride-1 (k+1)/2 convolution over the 2x2 space-to-depth rearrangement of x [N, H', W', 4C],
+    with w [k, k, C, O] padded by one zero tap in front to (k+1) x (k+1). Same output as the
+    direct form up to float32 summation order."""
+    n, h_in, w_in, c = x.shape
+    k = w.shape[0]
+    big, q = k + 1, padding + 1
+    h = (h_in + 2 * padding - k) // 2 + 1
+    wd = (w_in + 2 * padding - k) // 2 + 1
+    xp = jnp.pad(x, ((0, 0), (q, 2 * h + big - 2 - h_in - q), (q, 2 * wd + big - 2 - w_in - q), (0, 0)))
+    hp, wp = xp.shape[1] // 2, xp.shape[2] // 2
+    s2d = xp.reshape(n, hp, 2, wp, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(n, hp, wp, 4 * c)
+    w2 = jnp.pad(w, ((1, 0), (1, 0), (0, 0), (0, 0))).reshape(big // 2, 2, big // 2, 2, c, -1)
+    w2 = w2.transpose(0, 2, 1, 3, 4, 5).reshape(big // 2, big // 2, 4 * c, -1)
+    return lax.conv_general_dilated(
+        s2d,
+        w2,
+        (1, 1),
+        "VALID",
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        precision=precision,
+        preferred_element_type=preferred_element_type,
+    )
+
+
+def _stride2_direct(x, w, padding, precision, preferred_element_type):
+    return lax.conv_general_dilated(
+        x,
+        w,
+        (2, 2),
+        ((padding, padding), (padding, padding)),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        precision=precision,
+        preferred_element_type=preferred_element_type,
+    )
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _stride2_conv(x, w, padding, precision, preferred_element_type):
+    return _stride2_direct(x, w, padding, precision, preferred_element_type)
+
+
+def _stride2_conv_fwd(x, w, padding, precision, preferred_element_type):
+    return _stride2_conv(x, w, padding, precision, preferred_element_type), (x, w)
+
+
+def _stride2_conv_bwd(padding, precision, preferred_element_type, res, g):
+    x, w = res
+    _, vjp_x = jax.vjp(lambda x_: _stride2_direct(x_, w, padding, precision, preferred_element_type), x)  # XLA's own
+    # linear in w: the vjp at any point is the weight gradient
+    _, vjp_w = jax.vjp(lambda w_: _space_to_depth_conv(x, w_, padding, precision, preferred_element_type), w)
+    return vjp_x(g)[0], vjp_w(g)[0].astype(w.dtype)
+
+
+_stride2_conv.defvjp(_stride2_conv_fwd, _stride2_conv_bwd)
+
+
+def strided_conv(
+    lhs,
+    rhs,
+    window_strides,
+    padding,
+    lhs_dilation=None,
+    rhs_dilation=None,
+    dimension_numbers=None,
+    feature_group_count=1,
+    precision=None,
+    preferred_element_type=None,
+    **kw,
+):
+    """`lax.conv_general_dilated` of a stride-2 k x k kernel (k odd, NHWC x HWIO, padding k // 2):
+    the same forward (XLA's convolution, bitwise), with the weight gradient taken through the
+    space-to-depth form (`_space_to_depth_conv`), which XLA CPU runs 2-4x faster than its own
+    weight gradient for few input channels (the 7x7 stem on RGB: 76 -> 22 ms for 4 x 256^2
+    images, forward included; docs/NOTES.md, session 18). Other cases go to the convolution."""
+    k = rhs.shape[0]
+    p = k // 2
+    unit = all(d in (None, 1) or tuple(d) == (1, 1) for d in (lhs_dilation, rhs_dilation))
+    sym = not isinstance(padding, str) and all(tuple(q) == (p, p) for q in padding)
+    if (
+        lhs.ndim != 4
+        or rhs.shape[0] != rhs.shape[1]
+        or k % 2 == 0
+        or tuple(window_strides) != (2, 2)
+        or feature_group_count != 1
+        or not unit
+        or not sym
+        or kw.get("out_sharding") is not None
+    ):
+        return lax.conv_general_dilated(
+            lhs,
+            rhs,
+            window_strides,
+            padding,
+            lhs_dilation,
+            rhs_dilation,
+            dimension_numbers,
+            feature_group_count,
+            precision=precision,
+            preferred_element_type=preferred_element_type,
+            **kw,
+        )
+    return _stride2_conv(lhs, rhs, p, precision, preferred_element_type)
 
 
 def linear(cin: int, cout: int, *, bias: bool = False, rngs: nnx.Rngs) -> nnx.Linear:
