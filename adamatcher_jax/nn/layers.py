@@ -40,41 +40,25 @@ def conv(cin: int, cout: int, k: int, stride: int = 1, *, bias: bool = False, rn
     return nnx.Conv(cin, cout, (k, k), strides=stride, padding=((p, p), (p, p)), use_bias=bias, dtype=_COMPUTE.get(), rngs=rngs, **kw)
 
 
-def pointwise_conv(
-    lhs,
-    rhs,
-    window_strides,
-    padding,
-    lhs_dilation=None,
-    rhs_dilation=None,
-    dimension_numbers=None,
-    feature_group_count=1,
-    precision=None,
-    preferred_element_type=None,
-    **kw,
-):
-    """`lax.conv_general_dilated` of a 1x1 kernel (NHWC x HWIO, no padding or dilation) as a
-    strided slice and one matmul. Same values as XLA CPU's convolution (bitwise in our tests),
-    1.3x faster forward and 2-2.4x faster reverse pass on this CPU (docs/NOTES.md); other
-    cases go to the convolution."""
-    unit = all(d in (None, 1) or tuple(d) == (1, 1) for d in (lhs_dilation, rhs_dilation))
+def _plain(kw) -> bool:
+    """No dilation, one feature group, no output sharding: the case the rewrites below handle."""
+    unit = all(kw.get(d) in (None, 1) or tuple(kw[d]) == (1, 1) for d in ("lhs_dilation", "rhs_dilation"))
+    return unit and kw.get("feature_group_count", 1) == 1 and kw.get("out_sharding") is None
+
+
+def pointwise_conv(lhs, rhs, window_strides, padding, **kw):
+    """`lax.conv_general_dilated` (same arguments) of a 1x1 kernel (NHWC x HWIO, no padding or
+    dilation) as a strided slice and one matmul. Same values as XLA CPU's convolution (bitwise in
+    our tests), 1.3x faster forward and 2-2.4x faster reverse pass on this CPU (docs/NOTES.md);
+    other cases go to the convolution."""
     no_pad = not isinstance(padding, str) and all(tuple(q) == (0, 0) for q in padding)
-    if rhs.shape[:2] != (1, 1) or lhs.ndim != 4 or feature_group_count != 1 or not unit or not no_pad or kw.get("out_sharding") is not None:
-        return lax.conv_general_dilated(
-            lhs,
-            rhs,
-            window_strides,
-            padding,
-            lhs_dilation,
-            rhs_dilation,
-            dimension_numbers,
-            feature_group_count,
-            precision=precision,
-            preferred_element_type=preferred_element_type,
-        )
+    if rhs.shape[:2] != (1, 1) or lhs.ndim != 4 or not no_pad or not _plain(kw):
+        return lax.conv_general_dilated(lhs, rhs, window_strides, padding, **kw)
     sy, sx = window_strides
     x = lhs[:, ::sy, ::sx] if (sy, sx) != (1, 1) else lhs
-    return lax.dot_general(x, rhs[0, 0], (((3,), (0,)), ((), ())), precision=precision, preferred_element_type=preferred_element_type)
+    return lax.dot_general(
+        x, rhs[0, 0], (((3,), (0,)), ((), ())), precision=kw.get("precision"), preferred_element_type=kw.get("preferred_element_type")
+    )
 
 
 def _space_to_depth_conv(x, w, padding, precision, preferred_element_type):
@@ -135,52 +119,18 @@ def _stride2_conv_bwd(padding, precision, preferred_element_type, res, g):
 _stride2_conv.defvjp(_stride2_conv_fwd, _stride2_conv_bwd)
 
 
-def strided_conv(
-    lhs,
-    rhs,
-    window_strides,
-    padding,
-    lhs_dilation=None,
-    rhs_dilation=None,
-    dimension_numbers=None,
-    feature_group_count=1,
-    precision=None,
-    preferred_element_type=None,
-    **kw,
-):
-    """`lax.conv_general_dilated` of a stride-2 k x k kernel (k odd, NHWC x HWIO, padding k // 2):
-    the same forward (XLA's convolution, bitwise), with the weight gradient taken through the
-    space-to-depth form (`_space_to_depth_conv`), which XLA CPU runs 2-4x faster than its own
-    weight gradient for few input channels (the 7x7 stem on RGB: 76 -> 22 ms for 4 x 256^2
+def strided_conv(lhs, rhs, window_strides, padding, **kw):
+    """`lax.conv_general_dilated` (same arguments) of a stride-2 k x k kernel (k odd, NHWC x HWIO,
+    padding k // 2): the same forward (XLA's convolution, bitwise), with the weight gradient taken
+    through the space-to-depth form (`_space_to_depth_conv`), which XLA CPU runs 2-4x faster than
+    its own weight gradient for few input channels (the 7x7 stem on RGB: 76 -> 22 ms for 4 x 256^2
     images, forward included; docs/NOTES.md, session 18). Other cases go to the convolution."""
     k = rhs.shape[0]
     p = k // 2
-    unit = all(d in (None, 1) or tuple(d) == (1, 1) for d in (lhs_dilation, rhs_dilation))
     sym = not isinstance(padding, str) and all(tuple(q) == (p, p) for q in padding)
-    if (
-        lhs.ndim != 4
-        or rhs.shape[0] != rhs.shape[1]
-        or k % 2 == 0
-        or tuple(window_strides) != (2, 2)
-        or feature_group_count != 1
-        or not unit
-        or not sym
-        or kw.get("out_sharding") is not None
-    ):
-        return lax.conv_general_dilated(
-            lhs,
-            rhs,
-            window_strides,
-            padding,
-            lhs_dilation,
-            rhs_dilation,
-            dimension_numbers,
-            feature_group_count,
-            precision=precision,
-            preferred_element_type=preferred_element_type,
-            **kw,
-        )
-    return _stride2_conv(lhs, rhs, p, precision, preferred_element_type)
+    if lhs.ndim != 4 or rhs.shape[1] != k or k % 2 == 0 or tuple(window_strides) != (2, 2) or not sym or not _plain(kw):
+        return lax.conv_general_dilated(lhs, rhs, window_strides, padding, **kw)
+    return _stride2_conv(lhs, rhs, p, kw.get("precision"), kw.get("preferred_element_type"))
 
 
 def linear(cin: int, cout: int, *, bias: bool = False, rngs: nnx.Rngs) -> nnx.Linear:
