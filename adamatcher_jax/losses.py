@@ -23,6 +23,16 @@ FINE_WEIGHT = 1.0
 WINDOW_RADIUS = 2  # 5 // 2
 
 
+_EPS = 1e-6  # the probability clamp of the focal losses
+
+
+def _focal_terms(x, alpha, gamma, neg_alpha=None):
+    """Per-element focal terms of a positive and of a negative at (clamped) probability x."""
+    lp = -alpha * (1.0 - x) ** gamma * jnp.log(x)
+    ln = -(1.0 - alpha if neg_alpha is None else neg_alpha) * x**gamma * jnp.log(1.0 - x)
+    return lp, ln
+
+
 def focal(x, pos, neg, weight=None, alpha: float = ALPHA, gamma: float = GAMMA, neg_alpha: float | None = None):
     """Focal loss with separate means over positives and negatives (official `mask_focal_loss`).
 
@@ -31,9 +41,7 @@ def focal(x, pos, neg, weight=None, alpha: float = ALPHA, gamma: float = GAMMA, 
     means). If one set is empty only the other mean is used. neg_alpha: factor of the negative
     term (default 1 - alpha, as AdaMatcher; LoFTR uses alpha for both).
     """
-    x = jnp.clip(x, 1e-6, 1.0 - 1e-6)
-    lp = -alpha * (1.0 - x) ** gamma * jnp.log(x)
-    ln = -(1.0 - alpha if neg_alpha is None else neg_alpha) * x**gamma * jnp.log(1.0 - x)
+    lp, ln = _focal_terms(jnp.clip(x, _EPS, 1.0 - _EPS), alpha, gamma, neg_alpha)
     if weight is not None:
         lp = lp * weight
         ln = ln * weight
@@ -94,15 +102,6 @@ def _focal_dense_parts(sim, axis: int, target, valid, w0, w1, mx, z):
         pos = (jnp.arange(sim.shape[1])[None, :] == target[:, None]) & valid[:, None]
     w = w0[:, None] * w1[None, :]
     return p, pos, w
-
-
-_EPS = 1e-6
-
-
-def _focal_terms(x, alpha, gamma):
-    lp = -alpha * (1.0 - x) ** gamma * jnp.log(x)
-    ln = -(1.0 - alpha) * x**gamma * jnp.log(1.0 - x)
-    return lp, ln
 
 
 def _softmax_focal_fwd_axis(sim, axis, target, valid, w0, w1, alpha, gamma):
