@@ -76,6 +76,28 @@ def test_plot_training_joins_stages_and_dev_checkpoints(tmp_path):
         mod.main([str(tmp_path / "bad.jsonl"), str(out)])
 
 
+def test_plot_training_overlay_summarises_each_run(tmp_path):
+    """--overlay: runs drawn from step 0 with a loss-vs-wall-time panel; --json gives each run's
+    mean loss per third and seconds per step from the logged times (None without times)."""
+    mod = _load("plot_training")
+    fast, slow, untimed = tmp_path / "fast.jsonl", tmp_path / "slow.jsonl", tmp_path / "untimed.jsonl"
+    fast.write_text("".join(json.dumps({"step": s, "loss": float(s), "time": 100.0 + s}) + "\n" for s in range(10, 70, 10)))
+    slow.write_text("".join(json.dumps({"step": s, "loss": float(s), "time": 100.0 + 3 * s}) + "\n" for s in range(10, 70, 10)))
+    untimed.write_text("".join(json.dumps({"step": s, "loss": 1.0}) + "\n" for s in (10, 20)))
+    gap = tmp_path / "gap.jsonl"  # 1 s per step, plus a 100 s validation between steps 30 and 40
+    gap.write_text("".join(json.dumps({"step": s, "loss": 1.0, "time": s + (100.0 if s >= 40 else 0.0)}) + "\n" for s in range(10, 70, 10)))
+    out, js = tmp_path / "o.png", tmp_path / "o.json"
+    assert mod.main(["--overlay", f"fast={fast}", f"slow={slow}", f"u={untimed}", f"gap={gap}", str(out), "--json", str(js)]) == 0
+    r = json.loads(js.read_text())
+    assert r["fast"]["loss_by_third"] == [15.0, 35.0, 55.0] and r["fast"]["s_per_step"] == 1.0
+    assert r["slow"]["s_per_step"] == 3.0 and r["slow"]["wall_s"] == 150.0 and r["slow"]["median_s_per_step"] == 3.0
+    assert r["u"]["s_per_step"] is None and r["u"]["last_step"] == 20
+    assert r["gap"]["s_per_step"] == 3.0 and r["gap"]["median_s_per_step"] == 1.0  # the median leaves the validation out
+    import cv2
+
+    assert cv2.imread(str(out)).shape[1] == 2 * 640  # loss vs step, loss vs wall time
+
+
 def test_conv_weight_grad_forms_equal_autodiff(tmp_path):
     """benchmarks/conv_weight_grad.py: every hand-written weight gradient is the autodiff one."""
     mod = _load("conv_weight_grad")
