@@ -178,6 +178,52 @@ def test_homography_validation_of_the_bundled_model():
     assert strict["matches"] < v["matches"]
 
 
+def test_synthetic_max_upsample_keeps_views_sharp(tmp_path, monkeypatch):
+    """`data.max_upsample`: no view covers fewer than size / max_upsample photo pixels (the zoom
+    is capped instead) where the photo is large enough; off (0), views are magnified up to 10x and
+    the draws are those of the earlier stream; a photo too small for it gives its whole short side."""
+    from adamatcher_jax.training import data
+    from adamatcher_jax.training.loop import build_data
+
+    sides = []
+    real_view = data._view
+    monkeypatch.setattr(data, "_view", lambda rng, c, side, *a: sides.append(side) or real_view(rng, c, side, *a))
+    rng = np.random.default_rng(0)
+    photo = rng.integers(0, 255, (600, 800, 3), np.uint8)
+
+    def views(n=40, **over):
+        sides.clear()
+        cfg = SyntheticConfig(size=256, **over)
+        pairs = [data.make_pair(photo, np.random.default_rng(i), cfg) for i in range(n)]
+        return np.array(sides).reshape(n, 2), pairs
+
+    off, pairs_off = views()
+    assert (256 / off.min(1)).max() > 2.5  # unconstrained: strongly magnified views
+    on, pairs_on = views(max_upsample=1.5)
+    assert on.min() >= 256 / 1.5 - 1e-9 and on.max() <= 600
+    zoom_on = on.max(1) / on.min(1)
+    assert zoom_on.max() <= 600 / (256 / 1.5) + 1e-9 and zoom_on.max() > 2  # capped, not removed
+    changed = np.abs(on - off).max(1) > 1e-9
+    assert changed.any() and not changed.all()  # only the views that were too small move
+    for a, b, c in zip(pairs_off, pairs_on, changed):  # the same draws: equal pairs where no view moved
+        same = all(np.array_equal(a[k], b[k]) for k in ("image0", "image1", "H_0to1"))
+        assert same != c
+    sides.clear()
+    small = photo[:100, :120]
+    data.make_pair(small, np.random.default_rng(3), SyntheticConfig(size=256, max_upsample=1.5))
+    assert sides == [100, 100]
+    # the run config reaches the source, and bad values name the key
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "p.png"), photo)
+    cfg = load_config(REPO / "configs" / "tiny_smoke.json", [f'data.images=["{tmp_path}"]', "data.max_upsample=1.5"])
+    src = build_data(cfg.override(["data.load_side=512"]))
+    assert src.cfg.max_upsample == 1.5 and src.photo(0).shape == (384, 512, 3)
+    assert load_config(REPO / "configs" / "bundled_stage13.json").data.max_upsample == 1.5
+    with pytest.raises(ValueError, match="max_upsample must be >= 0"):
+        build_data(cfg.override(["data.max_upsample=-1"]))
+
+
 def test_synthetic_noise_follows_max_noise(tmp_path):
     """`data.max_noise` sets the std of the photometric noise (uniform in [0, max_noise] per
     image): on a flat photo every other photometric change is a constant, so the std of a view is

@@ -32,6 +32,11 @@ class SyntheticConfig:
     heavy_noise_prob: float = 0.0  # photometric: probability that an image's noise std is drawn in [0, heavy_noise] instead
     heavy_noise: float = 0.0
     load_side: int = 720  # photos are downscaled so that their longest side is at most this
+    # sharp views: the smaller (zoomed-in) view covers at least size / max_upsample photo pixels, so
+    # no view is magnified more than max_upsample x (the zoom is capped where the photo is too small
+    # for it); 0 = off (the earlier stream, no extra draws). Real image pairs are sharp at the sizes
+    # they are matched at; unconstrained views at 512-640 px are 2-10x magnified, blurred photos.
+    max_upsample: float = 0.0
 
 
 def list_images(folders) -> list[Path]:
@@ -85,6 +90,13 @@ def _photometric(rng, img, cfg: SyntheticConfig):
     return np.clip(x, 0, 1).astype(np.float32)
 
 
+def _sharp_views(base: float, zoom: float, short: float, min_side: float) -> tuple[float, float]:
+    """Widen the views (and cap the zoom) so that the smaller view side base / zoom is at least
+    min_side photo pixels where the photo's short side allows it."""
+    zoom = max(1.0, min(zoom, short / min_side))
+    return min(max(base, zoom * min_side), short), zoom
+
+
 def make_pair(photo: np.ndarray, rng: np.random.Generator, cfg: SyntheticConfig) -> dict:
     """One synthetic pair from a photo: two views related by a homography with a zoom of up to
     `max_zoom` between them (either image may be the zoomed-in one)."""
@@ -92,6 +104,8 @@ def make_pair(photo: np.ndarray, rng: np.random.Generator, cfg: SyntheticConfig)
     h, w = photo.shape[:2]
     base = rng.uniform(0.45, 0.8) * min(h, w)
     zoom = math.exp(rng.uniform(math.log(cfg.min_zoom), math.log(cfg.max_zoom)))
+    if cfg.max_upsample > 0:
+        base, zoom = _sharp_views(base, zoom, min(h, w), S / cfg.max_upsample)
     sides = [base, base / zoom] if rng.random() < 0.5 else [base / zoom, base]
     small = min(sides)
     c0 = (
@@ -123,6 +137,8 @@ class SyntheticPairs(grain.sources.RandomAccessDataSource if hasattr(grain.sourc
     def __init__(self, image_paths, cfg: SyntheticConfig = SyntheticConfig(), seed: int = 0, length: int = 10**9):
         if cfg.size % 32:
             raise ValueError(f"synthetic size must be a multiple of 32, got {cfg.size}")
+        if cfg.max_upsample < 0 or cfg.load_side < 32:
+            raise ValueError(f"synthetic max_upsample must be >= 0 (0 = off) and load_side >= 32, got {cfg.max_upsample}, {cfg.load_side}")
         for key in ("max_noise", "heavy_noise", "heavy_noise_prob"):
             if not 0 <= getattr(cfg, key) <= 1:
                 raise ValueError(

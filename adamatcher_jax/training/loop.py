@@ -88,6 +88,8 @@ def build_data(cfg: RunConfig, *, validation: bool = False):
         max_noise=d.max_noise,
         heavy_noise_prob=d.heavy_noise_prob,
         heavy_noise=d.heavy_noise,
+        max_upsample=d.max_upsample,
+        load_side=d.load_side,
     )
     if validation:
         folders = d.val_images or d.images

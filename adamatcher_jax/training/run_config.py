@@ -70,6 +70,8 @@ class DataSection:
     max_noise: float = 0.03  # synthetic: std of the photometric noise, uniform in [0, max_noise] per image
     heavy_noise_prob: float = 0.0  # synthetic: probability of a noise std in [0, heavy_noise] instead
     heavy_noise: float = 0.0
+    max_upsample: float = 0.0  # synthetic: views magnified at most this much (0 = off; data.py SyntheticConfig)
+    load_side: int = 720  # synthetic: photos downscaled to this longest side when loaded
     seed: int = 0
     num_threads: int = 2
     val_images: str | tuple[str, ...] | None = None  # synthetic validation folders (default: images)
