@@ -112,3 +112,43 @@ def test_conv_weight_grad_forms_equal_autodiff(tmp_path):
             assert f["ms"] > 0 and f["max_rel_diff"] < 1e-5, (r["shape"], name)
     with pytest.raises(SystemExit), contextlib.redirect_stderr(io.StringIO()):
         mod.main(["--shapes", "4x32x8"])
+
+
+def test_compare_pairs_tables_runs_side_by_side(tmp_path):
+    """benchmarks/compare_pairs.py on two eval runs of the runner (matchers with known errors):
+    the per-pair localisation error, the pairs solved at 3 px, a pair missing from a run."""
+    import cv2
+    import numpy as np
+
+    from adamatcher_jax.evaluation import runner
+    from adamatcher_jax.evaluation.readers import Pair
+
+    img = tmp_path / "a.png"
+    cv2.imwrite(str(img), np.zeros((120, 160), np.uint8))
+    H = np.array([[1.0, 0, 5], [0, 1, -3], [0, 0, 1]])
+    pairs = [Pair(id=f"scene/1-{i}", image0=img, image1=img, H_0to1=H) for i in (2, 3)]
+
+    class Shifted:  # matches on a grid, displaced by `off` px from the truth
+        def __init__(self, off):
+            self.off, self.settings = off, {"name": f"shifted{off}"}
+
+        def __call__(self, im0, im1):
+            g = np.stack(np.meshgrid(np.arange(10, 150, 10.0), np.arange(10, 110, 10.0)), -1).reshape(-1, 2)
+            return g, g + H[:2, 2] + [self.off, 0], np.ones(len(g))
+
+    runner.evaluate(pairs, Shifted(0.5), tmp_path / "good", benchmark="homography", progress=False)
+    runner.evaluate(pairs[:1], Shifted(4.0), tmp_path / "bad", benchmark="homography", progress=False)
+    mod = _load("compare_pairs")
+    md, js = tmp_path / "t.md", tmp_path / "t.json"
+    with contextlib.redirect_stdout(io.StringIO()) as out:
+        mod.main([f"good={tmp_path / 'good'}", f"bad={tmp_path / 'bad'}", "--data", str(tmp_path), "--md", str(md), "--json", str(js)])
+    text = out.getvalue()
+    assert text == md.read_text()
+    row2, row3 = (next(line for line in text.splitlines() if line.startswith(f"| scene/1-{i} ")) for i in (2, 3))
+    assert "/ 0.50 / 1.00 / 0.50 |" in row2 and "/ 4.00 / 0.00 / 4.00 |" in row2
+    assert row3.endswith("| - |")
+    s = json.loads(js.read_text())
+    assert s["good"]["solved@3px"] == ["scene/1-2", "scene/1-3"] and s["bad"]["solved@3px"] == []
+    assert s["good"]["median_loc_err@5"] == 0.5 and s["bad"]["median_loc_err@5"] == 4.0
+    with pytest.raises(SystemExit, match="no summary.json"):
+        mod.main([str(tmp_path / "nothing")])

@@ -73,3 +73,11 @@ def test_mma():
     m = M.mma(k0, k1, np.eye(3), thresholds=(1, 2, 5))
     assert (m["mma@1"], m["mma@2"], m["mma@5"]) == (0.25, 0.5, 0.75)
     assert M.mma(np.zeros((0, 2)), np.zeros((0, 2)), np.eye(3))["mma@3"] == 0.0
+
+
+def test_localisation_error():
+    k0 = np.array([[10.0, 10], [20, 20], [30, 30], [40, 40]])
+    k1 = k0 + np.array([[0.5, 0], [0, 1.5], [3.5, 0], [20, 0]])  # the 20 px match is left out
+    assert M.localisation_error(k0, k1, np.eye(3)) == 1.5
+    assert M.localisation_error(k0, k1, np.eye(3), within=1.0) == 0.5
+    assert np.isnan(M.localisation_error(k0[3:], k1[3:], np.eye(3)))

@@ -124,6 +124,14 @@ def mma(kpts0, kpts1, H_gt, thresholds=range(1, 11)) -> dict:
     return {f"mma@{t}": float(np.mean(e <= t)) if len(e) else 0.0 for t in thresholds}
 
 
+def localisation_error(kpts0, kpts1, H_gt, within: float = 5.0) -> float:
+    """Median reprojection error of the matches within `within` px of the truth (nan if none): how
+    precisely the roughly right matches are placed, apart from how many are right (MMA)."""
+    e = reprojection_errors(kpts0, kpts1, H_gt)
+    e = e[e <= within]
+    return float(np.median(e)) if len(e) else float("nan")
+
+
 def homography_summary(corner_errors, mmas=None, accuracy_thresholds=(1, 3, 5), auc_thresholds=(3, 5, 10)) -> dict:
     """Both HPatches protocols: fraction of pairs with corner error <= t (failures = misses), and
     the AUC of the corner-error curve up to t (SuperGlue / LoFTR style)."""

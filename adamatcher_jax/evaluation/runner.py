@@ -162,7 +162,7 @@ def evaluate(
             m = metrics.mma(k0, k1, p.H_0to1)
             corner.append(e)
             mmas.append(m)
-            rec.update(corner_error=e, **m)
+            rec.update(corner_error=e, **m, **{"loc_err@5": metrics.localisation_error(k0, k1, p.H_0to1)})
         else:
             e = metrics.pose_error(
                 k0, k1, p.K0, p.K1, p.T_0to1, protocol["ransac_pose_px"], protocol["ransac_conf"], protocol["ransac_runs"]
