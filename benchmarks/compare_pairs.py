@@ -15,10 +15,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
+import statistics
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _load(spec: str) -> tuple[str, dict]:
@@ -32,9 +30,9 @@ def _load(spec: str) -> tuple[str, dict]:
     return name or Path(path).name, s
 
 
-def _types(data_root: Path | None) -> dict:
-    idx = data_root / "homography" / "index.json" if data_root else None
-    if not idx or not idx.exists():
+def _types(data_root: Path) -> dict:
+    idx = data_root / "homography" / "index.json"
+    if not idx.exists():
         return {}
     out = {}
     for e in json.loads(idx.read_text()):
@@ -70,7 +68,7 @@ def table(runs: list[tuple[str, dict]], types: dict | None = None) -> tuple[str,
         if homography:
             rec["solved@3px"] = sorted(k for k, r in p.items() if r["corner_error"] <= 3)
             loc = [r["loc_err@5"] for r in p.values() if not math.isnan(r.get("loc_err@5", float("nan")))]
-            rec["median_loc_err@5"] = sorted(loc)[len(loc) // 2] if loc else float("nan")
+            rec["median_loc_err@5"] = statistics.median(loc) if loc else float("nan")
         summary[n] = rec
     if homography:
         lines.append("")

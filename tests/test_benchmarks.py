@@ -150,5 +150,7 @@ def test_compare_pairs_tables_runs_side_by_side(tmp_path):
     s = json.loads(js.read_text())
     assert s["good"]["solved@3px"] == ["scene/1-2", "scene/1-3"] and s["bad"]["solved@3px"] == []
     assert s["good"]["median_loc_err@5"] == 0.5 and s["bad"]["median_loc_err@5"] == 4.0
+    two = {"per_pair": [{"id": i, "matches": 1, "corner_error": 9.0, "mma@3": 0.0, "loc_err@5": e} for i, e in (("a", 1.0), ("b", 2.0))]}
+    assert mod.table([("two", two)])[1]["two"]["median_loc_err@5"] == 1.5  # the median of an even count
     with pytest.raises(SystemExit, match="no summary.json"):
         mod.main([str(tmp_path / "nothing")])
