@@ -220,3 +220,65 @@ def test_two_process_run_resumes_the_same_stream(one, two):
     assert len(_losses(two)) == 4
     np.testing.assert_allclose(_losses(two), _losses(one), rtol=1e-5)
     _same_params(_params(one), _params(two))
+
+
+def test_packed_pmean_is_the_per_leaf_mean_in_one_collective_per_dtype():
+    """`packed_pmean` gives exactly the per-leaf `pmean` (bitwise, shapes and dtypes kept) with
+    one collective per dtype: across processes each collective is a synchronising round trip."""
+    import jax
+    import jax.numpy as jnp
+
+    from adamatcher_jax.training.step import packed_pmean
+
+    r = np.random.default_rng(0)
+    tree = {
+        "w": jnp.asarray(r.normal(size=(2, 3, 4)), jnp.float32),
+        "b": jnp.asarray(r.normal(size=(2, 5)), jnp.float32),
+        "loss": jnp.asarray(r.normal(size=(2,)), jnp.float32),
+        "h": jnp.asarray(r.normal(size=(2, 7)), jnp.bfloat16),
+    }
+    packed = jax.vmap(lambda t: packed_pmean(t, "i"), axis_name="i")(tree)
+    plain = jax.vmap(lambda t: jax.lax.pmean(t, "i"), axis_name="i")(tree)
+    for k in tree:
+        assert packed[k].shape == tree[k].shape and packed[k].dtype == tree[k].dtype, k
+        np.testing.assert_array_equal(np.asarray(packed[k], np.float32), np.asarray(plain[k], np.float32), err_msg=k)
+    one = {k: v[0] for k, v in tree.items()}
+    jaxpr = jax.make_jaxpr(lambda t: packed_pmean(t, "i"), axis_env=[("i", 2)])(one)
+    assert [e.primitive.name for e in jaxpr.jaxpr.eqns].count("psum") == 2  # float32 + bfloat16
+
+
+def _primitives(jaxpr):
+    import jax
+
+    for e in jaxpr.eqns:
+        yield e.primitive.name
+        for v in e.params.values():
+            for sub in v if isinstance(v, (list, tuple)) else [v]:
+                if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                    yield from _primitives(sub.jaxpr)
+                elif isinstance(sub, jax.extend.core.Jaxpr):
+                    yield from _primitives(sub)
+
+
+def test_data_parallel_step_collectives_do_not_grow_with_the_parameter_leaves():
+    """The `axis_name` step averages gradients, loss and metrics in one packed collective; the
+    rest are BatchNorm's synchronised statistics (one per layer call and pass). A per-leaf mean
+    (one collective per parameter leaf) made the 2-process step 1.6x slower."""
+    import jax
+    from flax import nnx
+
+    from adamatcher_jax import AdaMatcher, tiny
+    from adamatcher_jax.training.data import SyntheticConfig, SyntheticPairs, batches, list_images
+    from adamatcher_jax.training.step import OptimConfig, init_state, make_optimizer, make_train_step
+
+    require(DATA / "natural")
+    batch = next(batches(SyntheticPairs(list_images(DATA / "natural"), SyntheticConfig(size=256), seed=0), 1, num_threads=1))
+    tx = make_optimizer(OptimConfig(lr=1e-3, warmup_steps=0))
+    model = AdaMatcher(tiny(), rngs=nnx.Rngs(0))
+    n_bn = sum(isinstance(m, nnx.BatchNorm) for _, m in nnx.iter_graph(model))
+    gd, state = init_state(model, tx)
+    jaxpr = jax.make_jaxpr(make_train_step(gd, tx, axis_name="data"), axis_env=[("data", 2)])(state, batch, jax.random.key(0))
+    n_psum = list(_primitives(jaxpr.jaxpr)).count("psum")
+    n_leaves = len(jax.tree.leaves(state.params))
+    # forward + reverse pass of each BatchNorm's statistics (layers may be called more than once) + 1
+    assert n_psum < n_leaves / 2 and n_psum <= 4 * n_bn + 1, (n_psum, n_bn, n_leaves)

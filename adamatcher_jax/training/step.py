@@ -91,6 +91,28 @@ def _set_bn_axis(model, axis_name):
             m.axis_name = axis_name
 
 
+def packed_pmean(tree, axis_name: str):
+    """`jax.lax.pmean(tree, axis_name)` as one collective per dtype instead of one per leaf.
+
+    The leaves of each dtype are raveled into one vector, averaged and split back, so the values
+    are those of the per-leaf pmean (the same element-wise mean). Across processes every collective
+    is a synchronising round trip (gloo on a CPU), and a per-leaf mean of the tiny preset's ~200
+    gradient leaves made the 2-process step 2x slower than this (docs/NOTES.md, session 21).
+    """
+    leaves, treedef = jax.tree.flatten(tree)
+    groups: dict[Any, list[int]] = {}
+    for i, x in enumerate(leaves):
+        groups.setdefault(jnp.result_type(x), []).append(i)
+    out = list(leaves)
+    for idx in groups.values():
+        parts = [jnp.ravel(leaves[i]) for i in idx]
+        flat = jax.lax.pmean(jnp.concatenate(parts) if len(parts) > 1 else parts[0], axis_name)
+        offsets = np.cumsum([0] + [p.size for p in parts])
+        for j, i in enumerate(idx):
+            out[i] = flat[offsets[j] : offsets[j + 1]].reshape(jnp.shape(leaves[i]))
+    return jax.tree.unflatten(treedef, out)
+
+
 def make_train_step(
     graphdef,
     tx,
@@ -117,17 +139,16 @@ def make_train_step(
 
         with jax.default_matmul_precision(precision):
             (loss, aux), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
+        terms = {k_: jnp.mean(v) for k_, v in aux["terms"].items()}
+        terms["scale"] = jnp.mean(aux["scale"])
         if axis_name is not None:
             _set_bn_axis(model, None)
-            grads = jax.lax.pmean(grads, axis_name)
-            loss = jax.lax.pmean(loss, axis_name)
+            grads, loss, terms = packed_pmean((grads, loss, terms), axis_name)
         _, _, rest = nnx.split(model, nnx.Param, ...)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        terms = {k_: jnp.mean(v) for k_, v in aux["terms"].items()}
-        metrics = {"loss": loss, "grad_norm": _norm(grads), **terms, "scale": jnp.mean(aux["scale"])}
-        if axis_name is not None:
-            metrics = jax.lax.pmean(metrics, axis_name)
+        # grads are already averaged, so grad_norm is the same on every device
+        metrics = {"loss": loss, "grad_norm": _norm(grads), **terms}
         return TrainState(params, rest, opt_state, state.step + 1), metrics
 
     return step
