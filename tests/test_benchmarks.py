@@ -154,3 +154,31 @@ def test_compare_pairs_tables_runs_side_by_side(tmp_path):
     assert mod.table([("two", two)])[1]["two"]["median_loc_err@5"] == 1.5  # the median of an even count
     with pytest.raises(SystemExit, match="no summary.json"):
         mod.main([str(tmp_path / "nothing")])
+
+
+def test_fine_calibration_summary_and_coarse_centres():
+    """benchmarks/fine_calibration.py: the slope per std quartile recovers a shrinkage that grows
+    with std, and `coarse_only` puts the refined side (and only it) back on its cell centre."""
+    import numpy as np
+
+    mod = _load("fine_calibration")
+    rng = np.random.default_rng(0)
+    true = rng.uniform(-3.9, 3.9, (400, 2))
+    std = np.repeat([0.2, 0.5, 0.8, 1.1], 100)
+    gain = np.repeat([0.9, 0.7, 0.5, 0.3], 100)
+    r = mod.summary(true * gain[:, None], true, std)
+    assert r["matches_in_window"] == 400
+    assert [q["slope_xy"][0] for q in r["by_std_quartile"]] == pytest.approx([0.9, 0.7, 0.5, 0.3])
+    assert r["slope_xy"][1] == pytest.approx(float(np.sum(true[:, 1] ** 2 * gain) / np.sum(true[:, 1] ** 2)))
+    m = {
+        "keypoints0": np.array([[17.0, 9.0], [40.0, 33.0]]),
+        "keypoints1": np.array([[5.0, 6.0], [7.0, 8.0]]),
+        "cell0": np.array([1 * 10 + 2, 4 * 10 + 5]),
+        "cell1": np.array([3, 10]),
+    }
+    k0, k1 = mod.coarse_only(m, 1, 10, np.array([1.0, 1.0]), np.array([2.0, 2.0]))
+    np.testing.assert_array_equal(k0, [[16.0, 8.0], [40.0, 32.0]])
+    np.testing.assert_array_equal(k1, m["keypoints1"])
+    k0, k1 = mod.coarse_only(m, 0, 10, np.array([1.0, 1.0]), np.array([2.0, 2.0]))
+    np.testing.assert_array_equal(k1, [[48.0, 0.0], [0.0, 16.0]])
+    np.testing.assert_array_equal(k0, m["keypoints0"])

@@ -81,3 +81,39 @@ def test_localisation_error():
     assert M.localisation_error(k0, k1, np.eye(3)) == 1.5
     assert M.localisation_error(k0, k1, np.eye(3), within=1.0) == 0.5
     assert np.isnan(M.localisation_error(k0[3:], k1[3:], np.eye(3)))
+
+
+@pytest.mark.parametrize("direction", [0, 1])
+def test_refinement_offsets_and_slope_of_a_known_shrinkage(direction):
+    """Matches whose refined side sits at centre + 0.5 * (truth - centre) give slope 0.5 on both
+    axes, in either direction; a true point outside the 4 px window is left out."""
+    rng = np.random.default_rng(0)
+    w8, h8 = 12, 10
+    H = np.array([[1.1, 0.02, 3.0], [-0.01, 1.05, -2.0], [1e-5, 0, 1]])
+    s0, s1 = np.array([1.5, 1.25]), np.array([2.0, 2.0])  # original / model pixels
+    cells_q = rng.integers(0, w8 * h8, 200)
+    q = np.stack([cells_q % w8, cells_q // w8], 1) * 8.0  # query points, model px (cell centres)
+    if direction == 0:  # image-0 cells query, image 1 refined
+        k0 = q * s0
+        true = M.warp_points(k0, H) / s1
+        sq, sr = s0, s1
+    else:
+        k1 = q * s1
+        true = M.warp_points(k1, np.linalg.inv(H)) / s0
+        sq, sr = s1, s0
+    ref_cells = np.clip(np.round(true / 8.0), 0, [w8 - 1, h8 - 1]).astype(int)
+    centre = ref_cells * 8.0
+    pred = (centre + 0.5 * (true - centre)) * sr
+    cell = ref_cells[:, 1] * w8 + ref_cells[:, 0]
+    if direction == 0:
+        args = (k0, pred, cells_q, cell)
+    else:
+        args = (pred, k1, cell, cells_q)
+    p, t, keep = M.refinement_offsets(*args, direction, w8, s0, s1, H)
+    inside = np.all(np.abs(true - centre) < 4, 1)
+    assert len(p) == inside.sum() > 100 and 0 < (~inside).sum() and sq is not sr
+    np.testing.assert_array_equal(keep, inside)
+    np.testing.assert_allclose(p, 0.5 * t, atol=1e-9)
+    assert M.offset_slope(p, t) == pytest.approx([0.5, 0.5])
+    assert M.offset_slope(t, t) == pytest.approx([1.0, 1.0])
+    assert np.isnan(M.offset_slope(np.zeros((0, 2)), np.zeros((0, 2)))).all()

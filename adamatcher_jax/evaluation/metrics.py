@@ -132,6 +132,37 @@ def localisation_error(kpts0, kpts1, H_gt, within: float = 5.0) -> float:
     return float(np.median(e)) if len(e) else float("nan")
 
 
+def refinement_offsets(kpts0, kpts1, cell0, cell1, direction: int, grid_w: int, scale0, scale1, H_0to1, radius: float = 4.0):
+    """Predicted and true offsets of the refined points from their window centres (model pixels).
+
+    The query side of a match keeps its 1/8 cell centre (8 * cell); the refined side is moved
+    from its cell centre by at most `radius` = 4 model pixels (spec section 9). Direction 0 refines
+    image 1, direction 1 image 0. kpts in original pixels (`Matcher` output), cells as
+    `Matches.cell0/1` (y * grid_w + x), scales the prepared images' (original / model).
+    Returns (pred [M, 2], true [M, 2], keep [N] bool): the offsets of the M matches whose true
+    point lies in the window, and which of the N matches they are.
+    """
+    kpts0, kpts1 = np.asarray(kpts0, np.float64), np.asarray(kpts1, np.float64)
+    H = np.asarray(H_0to1, np.float64)
+    if direction == 0:
+        cells, s, pred, true = cell1, scale1, kpts1, warp_points(kpts0, H) if len(kpts0) else kpts0
+    else:
+        cells, s, pred, true = cell0, scale0, kpts0, warp_points(kpts1, np.linalg.inv(H)) if len(kpts1) else kpts1
+    cells, s = np.asarray(cells), np.asarray(s, np.float64)
+    centre = np.stack([cells % grid_w, cells // grid_w], 1).astype(np.float64) * 8.0
+    pred, true = pred / s - centre, true / s - centre
+    keep = np.all(np.abs(true) < radius, axis=1)
+    return pred[keep], true[keep], keep
+
+
+def offset_slope(pred, true) -> list[float]:
+    """Per axis (x, y), the least-squares slope through the origin of predicted on true offsets:
+    1 for an unbiased refinement, < 1 when it is shrunk toward the window centre (nan if empty)."""
+    pred, true = np.asarray(pred, np.float64).reshape(-1, 2), np.asarray(true, np.float64).reshape(-1, 2)
+    den = np.sum(true * true, axis=0)
+    return [float(np.sum(pred[:, a] * true[:, a]) / den[a]) if den[a] > 0 else float("nan") for a in (0, 1)]
+
+
 def homography_summary(corner_errors, mmas=None, accuracy_thresholds=(1, 3, 5), auc_thresholds=(3, 5, 10)) -> dict:
     """Both HPatches protocols: fraction of pairs with corner error <= t (failures = misses), and
     the AUC of the corner-error curve up to t (SuperGlue / LoFTR style)."""
