@@ -182,3 +182,21 @@ def test_fine_calibration_summary_and_coarse_centres():
     k0, k1 = mod.coarse_only(m, 0, 10, np.array([1.0, 1.0]), np.array([2.0, 2.0]))
     np.testing.assert_array_equal(k1, [[48.0, 0.0], [0.0, 16.0]])
     np.testing.assert_array_equal(k0, m["keypoints0"])
+
+
+def test_train_processes_commands_and_rate(tmp_path):
+    """benchmarks/train_processes.py: one command per process with the jax.distributed flags (none
+    for one process, which is never pinned), and the step rate read from a metrics log."""
+    mod = _load("train_processes")
+    one = mod.commands("c.json", tmp_path, 1, 10, True, 1234)
+    assert len(one) == 1 and "--coordinator" not in one[0] and one[0][0] != "taskset"
+    two = mod.commands("c.json", tmp_path, 2, 10, False, 1234)
+    assert [c[c.index("--process-id") + 1] for c in two] == ["0", "1"]
+    assert all(c[c.index("--coordinator") + 1] == "127.0.0.1:1234" and c[c.index("--stop-after") + 1] == "10" for c in two)
+    log = tmp_path / "metrics.jsonl"
+    rows = [{"step": s, "loss": 3.0 - s / 100, "time": 100.0 + s / 2} for s in (10, 20, 30, 40)] + [{"step": 40, "val": 1}]
+    log.write_text("\n".join(json.dumps(r) for r in rows))
+    r = mod.rate(log, 20)
+    assert (r["from_step"], r["to_step"]) == (20, 40) and r["steps_per_s"] == pytest.approx(2.0) and r["loss"] == pytest.approx(2.6)
+    with pytest.raises(ValueError, match="fewer than two"):
+        mod.rate(log, 40)
