@@ -97,6 +97,8 @@ def coarse_only(m, direction, w8, s0, s1):
 
 def main(argv=None):
     a = parse(argv)
+    import cv2
+
     from adamatcher_jax.bundled import default_weights
     from adamatcher_jax.config import AdaMatcherConfig
     from adamatcher_jax.convert import load_official
@@ -125,8 +127,6 @@ def main(argv=None):
         for pair in homography_index(a.real):
             pred, true, std, (m, d, w8, s0, s1) = pair_offsets(matcher, str(pair.image0), str(pair.image1), pair.H_0to1, a.resize)
             P.append(pred), T.append(true), S.append(std)
-            import cv2
-
             hw = cv2.imread(str(pair.image0)).shape[:2]
             fine_err.append(metrics.corner_error(metrics.estimate_homography(m["keypoints0"], m["keypoints1"]), pair.H_0to1, hw))
             c0, c1 = coarse_only(m, d, w8, s0, s1)
