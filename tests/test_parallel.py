@@ -263,7 +263,7 @@ def _primitives(jaxpr):
 def test_data_parallel_step_collectives_do_not_grow_with_the_parameter_leaves():
     """The `axis_name` step averages gradients, loss and metrics in one packed collective; the
     rest are BatchNorm's synchronised statistics (one per layer call and pass). A per-leaf mean
-    (one collective per parameter leaf) made the 2-process step 1.6x slower."""
+    (one collective per parameter leaf) made the 2-process step 1.7x slower."""
     import jax
     from flax import nnx
 

@@ -97,7 +97,7 @@ def packed_pmean(tree, axis_name: str):
     The leaves of each dtype are raveled into one vector, averaged and split back, so the values
     are those of the per-leaf pmean (the same element-wise mean). Across processes every collective
     is a synchronising round trip (gloo on a CPU), and a per-leaf mean of the tiny preset's ~200
-    gradient leaves made the 2-process step 2x slower than this (docs/NOTES.md, session 21).
+    gradient leaves made the 2-process step 1.7x slower than this (docs/NOTES.md, session 21).
     """
     leaves, treedef = jax.tree.flatten(tree)
     groups: dict[Any, list[int]] = {}
