@@ -16,7 +16,10 @@ import argparse
 import json
 import math
 import statistics
+import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _load(spec: str) -> tuple[str, dict]:
@@ -31,14 +34,12 @@ def _load(spec: str) -> tuple[str, dict]:
 
 
 def _types(data_root: Path) -> dict:
-    idx = data_root / "homography" / "index.json"
-    if not idx.exists():
+    """Pair id -> pair type of the shared/data homography index (empty without one)."""
+    if not (data_root / "homography" / "index.json").exists():
         return {}
-    out = {}
-    for e in json.loads(idx.read_text()):
-        a, b = (Path(e[k]).stem for k in ("image0", "image1"))
-        out[f"{e['scene']}/{a}-{b}"] = e.get("type", "")
-    return out
+    from adamatcher_jax.evaluation.readers import homography_index
+
+    return {p.id: p.meta.get("type") or "" for p in homography_index(data_root)}
 
 
 def _fmt(x: float, d: int = 2) -> str:

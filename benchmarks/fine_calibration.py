@@ -52,16 +52,16 @@ def raw_matches(matcher, im0, im1, resize):
     out = jax.device_get(matcher.compile(p0, p1)(matcher.variables, p0.image, p1.image, p0.mask, p1.mask, p0.scale, p1.scale))
     v = np.asarray(out.valid)
     pick = {k: np.asarray(getattr(out, k))[v] for k in ("keypoints0", "keypoints1", "cell0", "cell1", "std")}
-    return pick, int(out.direction), p0.image.shape[1] // 8, p0.scale, p1.scale
+    return pick, int(out.direction), p0.image.shape[1] // 8, p0.scale, p1.scale, p0.hw_orig
 
 
 def pair_offsets(matcher, im0, im1, H, resize):
     from adamatcher_jax.evaluation import metrics
 
-    m, direction, w8, s0, s1 = raw_matches(matcher, im0, im1, resize)
+    m, direction, w8, s0, s1, hw0 = raw_matches(matcher, im0, im1, resize)
     pred, true, keep = metrics.refinement_offsets(m["keypoints0"], m["keypoints1"], m["cell0"], m["cell1"], direction, w8, s0, s1, H)
     std = m["std"][keep]
-    return pred, true, std, (m, direction, w8, s0, s1)
+    return pred, true, std, (m, direction, w8, s0, s1), hw0
 
 
 def summary(pred, true, std) -> dict:
@@ -87,18 +87,18 @@ def summary(pred, true, std) -> dict:
 
 def coarse_only(m, direction, w8, s0, s1):
     """The matches with the refined side put back on its cell centre (original pixels)."""
+    from adamatcher_jax.evaluation.metrics import cell_centres
+
     k0, k1 = m["keypoints0"].astype(np.float64), m["keypoints1"].astype(np.float64)
     if direction == 0:
-        k1 = np.stack([m["cell1"] % w8, m["cell1"] // w8], 1) * 8.0 * np.asarray(s1)
+        k1 = cell_centres(m["cell1"], w8) * np.asarray(s1)
     else:
-        k0 = np.stack([m["cell0"] % w8, m["cell0"] // w8], 1) * 8.0 * np.asarray(s0)
+        k0 = cell_centres(m["cell0"], w8) * np.asarray(s0)
     return k0, k1
 
 
 def main(argv=None):
     a = parse(argv)
-    import cv2
-
     from adamatcher_jax.bundled import default_weights
     from adamatcher_jax.config import AdaMatcherConfig
     from adamatcher_jax.convert import load_official
@@ -116,7 +116,7 @@ def main(argv=None):
     for i in range(len(ds)):
         p = ds[i]
         u8 = [(np.clip(p[k], 0, 1) * 255).round().astype(np.uint8) for k in ("image0", "image1")]
-        pred, true, std, _ = pair_offsets(matcher, u8[0], u8[1], p["H_0to1"], None)
+        pred, true, std, *_ = pair_offsets(matcher, u8[0], u8[1], p["H_0to1"], None)
         for lst, x in zip(acc[p["bin"]], (pred, true, std)):
             lst.append(x)
     for b, (P, T, S) in zip(ds.bins, acc):
@@ -125,9 +125,8 @@ def main(argv=None):
     if a.real:
         P, T, S, fine_err, coarse_err = [], [], [], [], []
         for pair in homography_index(a.real):
-            pred, true, std, (m, d, w8, s0, s1) = pair_offsets(matcher, str(pair.image0), str(pair.image1), pair.H_0to1, a.resize)
+            pred, true, std, (m, d, w8, s0, s1), hw = pair_offsets(matcher, str(pair.image0), str(pair.image1), pair.H_0to1, a.resize)
             P.append(pred), T.append(true), S.append(std)
-            hw = cv2.imread(str(pair.image0)).shape[:2]
             fine_err.append(metrics.corner_error(metrics.estimate_homography(m["keypoints0"], m["keypoints1"]), pair.H_0to1, hw))
             c0, c1 = coarse_only(m, d, w8, s0, s1)
             coarse_err.append(metrics.corner_error(metrics.estimate_homography(c0, c1), pair.H_0to1, hw))

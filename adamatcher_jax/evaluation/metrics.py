@@ -132,6 +132,12 @@ def localisation_error(kpts0, kpts1, H_gt, within: float = 5.0) -> float:
     return float(np.median(e)) if len(e) else float("nan")
 
 
+def cell_centres(cells, grid_w: int):
+    """Model-pixel centres (x, y) = 8 * (cell % grid_w, cell // grid_w) of 1/8-grid cells [N] -> [N, 2]."""
+    cells = np.asarray(cells)
+    return np.stack([cells % grid_w, cells // grid_w], 1).astype(np.float64) * 8.0
+
+
 def refinement_offsets(kpts0, kpts1, cell0, cell1, direction: int, grid_w: int, scale0, scale1, H_0to1, radius: float = 4.0):
     """Predicted and true offsets of the refined points from their window centres (model pixels).
 
@@ -148,8 +154,8 @@ def refinement_offsets(kpts0, kpts1, cell0, cell1, direction: int, grid_w: int, 
         cells, s, pred, true = cell1, scale1, kpts1, warp_points(kpts0, H) if len(kpts0) else kpts0
     else:
         cells, s, pred, true = cell0, scale0, kpts0, warp_points(kpts1, np.linalg.inv(H)) if len(kpts1) else kpts1
-    cells, s = np.asarray(cells), np.asarray(s, np.float64)
-    centre = np.stack([cells % grid_w, cells // grid_w], 1).astype(np.float64) * 8.0
+    s = np.asarray(s, np.float64)
+    centre = cell_centres(cells, grid_w)
     pred, true = pred / s - centre, true / s - centre
     keep = np.all(np.abs(true) < radius, axis=1)
     return pred[keep], true[keep], keep

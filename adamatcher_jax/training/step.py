@@ -106,7 +106,7 @@ def packed_pmean(tree, axis_name: str):
     out = list(leaves)
     for idx in groups.values():
         parts = [jnp.ravel(leaves[i]) for i in idx]
-        flat = jax.lax.pmean(jnp.concatenate(parts) if len(parts) > 1 else parts[0], axis_name)
+        flat = jax.lax.pmean(jnp.concatenate(parts), axis_name)
         offsets = np.cumsum([0] + [p.size for p in parts])
         for j, i in enumerate(idx):
             out[i] = flat[offsets[j] : offsets[j + 1]].reshape(jnp.shape(leaves[i]))
