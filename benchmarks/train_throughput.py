@@ -49,6 +49,7 @@ def parse(argv=None):
     ap.add_argument("--remat", action="store_true", help="rematerialise backbone + per-pair stages")
     ap.add_argument("--compile-only", action="store_true", help="compile the step and report its cost and memory; do not run it")
     ap.add_argument("--no-stages", action="store_true", help="only the whole step (faster)")
+    ap.add_argument("--trainable", default="", help="parameter path prefixes the step trains, comma-separated (optim.trainable)")
     ap.add_argument("--out", default=None, help="JSON path (default benchmarks/results/...)")
     return ap.parse_args(argv)
 
@@ -163,7 +164,13 @@ def main(argv=None) -> int:
     res["ms"]["host_to_device"] = _median_ms(lambda: put(host), a.repeats)
     batch = put(host)
 
-    step = compiled_step(gd, tx, mesh, mode="shard_map", remat=a.remat)
+    trainable = tuple(p for p in a.trainable.split(",") if p)
+    if trainable:
+        from adamatcher_jax.training.step import check_trainable
+
+        check_trainable(state.params, trainable)
+    res["trainable"] = list(trainable)
+    step = compiled_step(gd, tx, mesh, mode="shard_map", remat=a.remat, trainable=trainable)
     st = replicate(state, mesh) if mesh is not None else jax.tree.map(lambda x: x.copy(), state)  # donated
     t = time.perf_counter()
     compiled = step.lower(st, batch, key).compile()

@@ -136,3 +136,17 @@ def steps_on_one_pair(model_cfg, images, steps: int = 4):
     assert all(np.isfinite(losses)) and losses[-1] < losses[0], losses
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state.params))
     return gd, state, batch, m
+
+
+def primitives(jaxpr):
+    """Names of the primitives of a jaxpr, with those of its sub-jaxprs (scan, cond, pjit, ...)."""
+    import jax
+
+    for e in jaxpr.eqns:
+        yield e.primitive.name
+        for v in e.params.values():
+            for sub in v if isinstance(v, (list, tuple)) else [v]:
+                if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                    yield from primitives(sub.jaxpr)
+                elif isinstance(sub, jax.extend.core.Jaxpr):
+                    yield from primitives(sub)

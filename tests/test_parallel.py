@@ -15,7 +15,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from .conftest import DATA, REPO, require, xla_flags
+from .conftest import DATA, REPO, primitives, require, xla_flags
 
 pytestmark = pytest.mark.slow
 
@@ -247,19 +247,6 @@ def test_packed_pmean_is_the_per_leaf_mean_in_one_collective_per_dtype():
     assert [e.primitive.name for e in jaxpr.jaxpr.eqns].count("psum") == 2  # float32 + bfloat16
 
 
-def _primitives(jaxpr):
-    import jax
-
-    for e in jaxpr.eqns:
-        yield e.primitive.name
-        for v in e.params.values():
-            for sub in v if isinstance(v, (list, tuple)) else [v]:
-                if isinstance(sub, jax.extend.core.ClosedJaxpr):
-                    yield from _primitives(sub.jaxpr)
-                elif isinstance(sub, jax.extend.core.Jaxpr):
-                    yield from _primitives(sub)
-
-
 def test_data_parallel_step_collectives_do_not_grow_with_the_parameter_leaves():
     """The `axis_name` step averages gradients, loss and metrics in one packed collective; the
     rest are BatchNorm's synchronised statistics (one per layer call and pass). A per-leaf mean
@@ -278,7 +265,7 @@ def test_data_parallel_step_collectives_do_not_grow_with_the_parameter_leaves():
     n_bn = sum(isinstance(m, nnx.BatchNorm) for _, m in nnx.iter_graph(model))
     gd, state = init_state(model, tx)
     jaxpr = jax.make_jaxpr(make_train_step(gd, tx, axis_name="data"), axis_env=[("data", 2)])(state, batch, jax.random.key(0))
-    n_psum = list(_primitives(jaxpr.jaxpr)).count("psum")
+    n_psum = list(primitives(jaxpr.jaxpr)).count("psum")
     n_leaves = len(jax.tree.leaves(state.params))
     # forward + reverse pass of each BatchNorm's statistics (layers may be called more than once) + 1
     assert n_psum < n_leaves / 2 and n_psum <= 4 * n_bn + 1, (n_psum, n_bn, n_leaves)

@@ -26,7 +26,7 @@ from . import distributed as dist
 from .checkpoint import Checkpointer
 from .data import SyntheticConfig, SyntheticPairs, batches, list_images
 from .run_config import DataSection, RunConfig, as_run_config
-from .step import compiled_step, data_mesh, init_state, make_optimizer, pmap_batch, pmap_replicate, replicate, shard_batch
+from .step import check_trainable, compiled_step, data_mesh, init_state, make_optimizer, pmap_batch, pmap_replicate, replicate, shard_batch
 from .tensorboard import open_writer
 
 
@@ -158,7 +158,8 @@ def _step_for(graphdef, tx, cfg: RunConfig, mesh, mode):
     key = (graphdef, cfg.optim, mesh, mode, t.precision, t.padding, t.remat)
     step = _STEPS.pop(key, None)
     if step is None:
-        step = compiled_step(graphdef, tx, mesh, mode=mode or "shard_map", precision=t.precision, padding=t.padding, remat=t.remat)
+        kw = {"precision": t.precision, "padding": t.padding, "remat": t.remat, "trainable": cfg.optim.trainable}
+        step = compiled_step(graphdef, tx, mesh, mode=mode or "shard_map", **kw)
     _STEPS[key] = step  # most recently used last
     while len(_STEPS) > _STEPS_KEEP:
         _STEPS.pop(next(iter(_STEPS)))
@@ -181,6 +182,7 @@ def train(cfg: RunConfig, out_dir, *, log=print, progress: bool = True, stop_aft
         load_official_into(model, sd, source=cfg.model.init)
     tx = make_optimizer(cfg.optim)
     graphdef, state = init_state(model, tx)
+    check_trainable(state.params, cfg.optim.trainable)
     n_proc, n_dev = jax.process_count(), jax.device_count()
     parallel = n_dev > 1 if t.data_parallel == "auto" else bool(t.data_parallel)
     mode = t.parallel if parallel else None

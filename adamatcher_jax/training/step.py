@@ -40,6 +40,9 @@ class OptimConfig:
     eps: float = 1e-8
     clip_norm: float = 0.5
     accumulate: int = 1  # gradient accumulation (micro-steps per update)
+    # parameter path prefixes to train, e.g. ("fine_module",); empty: all. The rest is frozen and
+    # runs as at inference (BatchNorm on its running statistics); `make_train_step(trainable=...)`
+    trainable: tuple[str, ...] = ()
 
 
 def learning_rate(cfg: OptimConfig):
@@ -113,6 +116,46 @@ def packed_pmean(tree, axis_name: str):
     return jax.tree.unflatten(treedef, out)
 
 
+def _path(path) -> str:
+    return "/".join(map(str, path))
+
+
+def _under(path: str, prefixes) -> bool:
+    return any(path == p or path.startswith(p + "/") for p in prefixes)
+
+
+def trainable_filter(prefixes):
+    """nnx filter of the parameters under the path prefixes (`"fine_module"`,
+    `"backbone/layer1_outconv2_0"`; "/" joins the attribute names of `AdaMatcher`)."""
+    return nnx.All(nnx.Param, _prefix_filter(prefixes))
+
+
+def _prefix_filter(prefixes):
+    return lambda path, _: _under(_path(path), prefixes)
+
+
+def check_trainable(params, prefixes) -> None:
+    """Raise a ValueError naming each prefix of `optim.trainable` that matches no parameter."""
+    paths = ["/".join(map(str, k)) for k, _ in params.flat_state()]
+    for p in prefixes:
+        if not any(_under(q, [p]) for q in paths):
+            top = sorted({q.split("/")[0] for q in paths})
+            near = sorted({"/".join(q.split("/")[:2]) for q in paths if q.split("/")[0] == p.split("/")[0]})
+            raise ValueError(
+                f"optim.trainable prefix {p!r} matches no parameter (top-level: {', '.join(top)}"
+                + (f"; under {p.split('/')[0]!r}: {', '.join(near[:12])}{' ...' if len(near) > 12 else ''}" if near else "")
+                + ")"
+            )
+
+
+def _freeze_batchnorm(model, prefixes):
+    """BatchNorm layers outside the trained prefixes run on their running statistics (as at
+    inference) and leave them unchanged."""
+    for path, m in nnx.iter_graph(model):
+        if isinstance(m, nnx.BatchNorm) and not _under(_path(path), prefixes):
+            m.use_running_average = True
+
+
 def make_train_step(
     graphdef,
     tx,
@@ -121,14 +164,23 @@ def make_train_step(
     axis_name: str | None = None,
     padding: str = "exclude",
     remat: bool = False,
+    trainable: tuple[str, ...] = (),
 ):
     """Returns step(state, batch, key) -> (state, metrics). Pure; jit it (or shard_map / pmap it
-    with `axis_name`). `key` is folded with the step so a resumed run draws the same numbers."""
+    with `axis_name`). `key` is folded with the step so a resumed run draws the same numbers.
+
+    `trainable` (path prefixes, `OptimConfig.trainable`): only those parameters are differentiated
+    and updated, so the reverse pass skips everything the loss does not need for them (a frozen
+    backbone costs no backward); frozen parameters keep their values exactly (no weight decay),
+    frozen BatchNorm layers use and keep their running statistics. Empty: train everything."""
+    trainable = tuple(trainable)
 
     def step(state: TrainState, batch, key):
         model = nnx.merge(graphdef, state.params, state.rest)
         if axis_name is not None:  # BatchNorm only: LayerNorm's axis_name would mix tokens across devices
             _set_bn_axis(model, axis_name)
+        if trainable:
+            _freeze_batchnorm(model, trainable)
         k = jax.random.fold_in(key, state.step)
         # pairs draw random numbers by global index: a device holding pairs [o, o + b) of the
         # global batch draws what one device holding the whole batch draws for them
@@ -137,8 +189,11 @@ def make_train_step(
         def loss_fn(m):
             return training_loss(m, batch, k, padding=padding, remat=remat, pair_offset=offset)
 
+        wrt = trainable_filter(trainable) if trainable else nnx.Param
         with jax.default_matmul_precision(precision):
-            (loss, aux), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
+            (loss, aux), grads = nnx.value_and_grad(loss_fn, has_aux=True, argnums=nnx.DiffState(0, wrt))(model)
+        if trainable:  # zeros for the frozen leaves: the optimizer sees the whole tree
+            grads = nnx.merge_state(jax.tree.map(jnp.zeros_like, state.params), grads)
         terms = {k_: jnp.mean(v) for k_, v in aux["terms"].items()}
         terms["scale"] = jnp.mean(aux["scale"])
         if axis_name is not None:
@@ -146,6 +201,10 @@ def make_train_step(
             grads, loss, terms = packed_pmean((grads, loss, terms), axis_name)
         _, _, rest = nnx.split(model, nnx.Param, ...)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        if trainable:  # no weight decay (nor any update) for frozen parameters
+            trained = state.params.filter(_prefix_filter(trainable))
+            keep = nnx.merge_state(jax.tree.map(lambda _: False, state.params), jax.tree.map(lambda _: True, trained))
+            updates = jax.tree.map(lambda u, k_: u if k_ else jnp.zeros_like(u), updates, keep)
         params = optax.apply_updates(state.params, updates)
         # grads are already averaged, so grad_norm is the same on every device
         metrics = {"loss": loss, "grad_norm": _norm(grads), **terms}
