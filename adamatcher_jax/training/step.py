@@ -136,7 +136,7 @@ def _prefix_filter(prefixes):
 
 def check_trainable(params, prefixes) -> None:
     """Raise a ValueError naming each prefix of `optim.trainable` that matches no parameter."""
-    paths = ["/".join(map(str, k)) for k, _ in params.flat_state()]
+    paths = [_path(k) for k, _ in params.flat_state()]
     for p in prefixes:
         if not any(_under(q, [p]) for q in paths):
             top = sorted({q.split("/")[0] for q in paths})
