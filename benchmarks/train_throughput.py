@@ -114,7 +114,16 @@ def main(argv=None) -> int:
     from adamatcher_jax.nn.model import AdaMatcher
     from adamatcher_jax.training.data import SyntheticConfig, SyntheticPairs, batches, list_images
     from adamatcher_jax.training.forward import training_loss
-    from adamatcher_jax.training.step import OptimConfig, compiled_step, data_mesh, init_state, make_optimizer, replicate, shard_batch
+    from adamatcher_jax.training.step import (
+        OptimConfig,
+        check_trainable,
+        compiled_step,
+        data_mesh,
+        init_state,
+        make_optimizer,
+        replicate,
+        shard_batch,
+    )
 
     jax.config.update("jax_default_matmul_precision", "highest")  # the training step's default precision
     n_dev = a.devices or 1
@@ -165,10 +174,10 @@ def main(argv=None) -> int:
     batch = put(host)
 
     trainable = tuple(p for p in a.trainable.split(",") if p)
-    if trainable:
-        from adamatcher_jax.training.step import check_trainable
-
+    try:
         check_trainable(state.params, trainable)
+    except ValueError as e:
+        raise SystemExit(f"error: --trainable: {e}") from None
     res["trainable"] = list(trainable)
     step = compiled_step(gd, tx, mesh, mode="shard_map", remat=a.remat, trainable=trainable)
     st = replicate(state, mesh) if mesh is not None else jax.tree.map(lambda x: x.copy(), state)  # donated
