@@ -8,6 +8,11 @@ import os
 import sys
 from pathlib import Path
 
+WEIGHTS_HELP = (
+    "official checkpoint (.ckpt/.pth), converted .npz, a train.py run directory, or RUN@STEP "
+    "(that checkpoint of a run); default: the bundled model"
+)
+
 
 def _say(msg: str) -> None:
     """Progress for the person at the terminal (stderr, at once); results go to stdout."""
@@ -321,7 +326,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     def common(p):
         p.add_argument(
-            "--weights", help="official checkpoint (.ckpt/.pth), converted .npz, or a train.py run directory (default: bundled model)"
+            "--weights",
+            help=WEIGHTS_HELP,
         )
         p.add_argument(
             "--resize",
@@ -384,8 +390,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--overwrite", action="store_true", help="recompute and replace results of other settings")
     e.set_defaults(func=cmd_eval)
 
-    c = sub.add_parser("convert", help="convert an official checkpoint to .npz (needs torch for .ckpt)")
-    c.add_argument("checkpoint")
+    c = sub.add_parser("convert", help="convert an official checkpoint (needs torch for .ckpt) or a train.py checkpoint (RUN@STEP) to .npz")
+    c.add_argument("checkpoint", help="official .ckpt/.pth, .npz, a train.py run directory, or RUN@STEP")
     c.add_argument("output")
     c.add_argument(
         "--set",
@@ -398,7 +404,8 @@ def build_parser() -> argparse.ArgumentParser:
     x = sub.add_parser("export", help="write a jax.export artifact (StableHLO + weights) that runs with only jax installed")
     x.add_argument("output", help="artifact file (a .json description is written next to it)")
     x.add_argument(
-        "--weights", help="official checkpoint (.ckpt/.pth), converted .npz, or a train.py run directory (default: bundled model)"
+        "--weights",
+        help=WEIGHTS_HELP,
     )
     x.add_argument("--size", type=_size_arg, required=True, help="input HEIGHTxWIDTH of image0 (multiples of 32)")
     x.add_argument("--size1", type=_size_arg, help="input HEIGHTxWIDTH of image1 (default: --size)")
@@ -418,6 +425,13 @@ def main(argv=None) -> int:
     except (FileNotFoundError, IsADirectoryError, ValueError, OSError, ImportError, KeyError) as e:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e  # KeyError's str() is a repr
         print(f"error: {msg}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:  # a train.py checkpoint (--weights RUN@STEP) that cannot be read
+        from .training.checkpoint import TrainCheckpointError
+
+        if not isinstance(e, TrainCheckpointError):
+            raise
+        print(f"error: {e}", file=sys.stderr)
         return 2
 
 

@@ -188,8 +188,9 @@ def _caller_fields(cfg: AdaMatcherConfig | None, overrides: Mapping | None) -> d
 def load_official(
     path: str | os.PathLike, cfg: AdaMatcherConfig | None = None, *, overrides: Mapping | None = None, log=None
 ) -> AdaMatcher:
-    """Build a model from an official checkpoint, a converted / exported .npz, or a train.py run
-    directory (its model.npz).
+    """Build a model from an official checkpoint, a converted / exported .npz, or a train.py run:
+    `RUN` (its model.npz; the latest checkpoint while the run has none yet) or `RUN@STEP` (the
+    checkpoint of that step, see `run_checkpoint`).
 
     Files written by `save_npz` carry their config; the model gets that saved config with the
     caller's choices on top: the runtime fields of `cfg` (max_matches, fine_chunk, precision,
@@ -198,9 +199,18 @@ def load_official(
     print) is told which saved fields the caller's values replaced. Files without a config (official
     checkpoints) use `cfg` (default: the official outdoor config) with `overrides`.
     """
-    if os.path.isdir(path) and os.path.isfile(os.path.join(path, "model.npz")):
-        path = os.path.join(path, "model.npz")  # a train.py run directory
-    sd = read_state_dict(path)
+    run, step = run_checkpoint(path)
+    if run is not None:  # a checkpoint of a train.py run: its arrays and saved config, as save_npz writes them
+        from .training.checkpoint import checkpoint_model
+
+        trained = checkpoint_model(run, step)
+        sd = export_official(trained)
+        sd[CONFIG_KEY] = np.array(trained.cfg.to_json())
+        path = f"{run}@{step}"
+    else:
+        if os.path.isdir(path) and os.path.isfile(os.path.join(path, "model.npz")):
+            path = os.path.join(path, "model.npz")  # a finished train.py run directory
+        sd = read_state_dict(path)
     mine = _caller_fields(cfg, overrides)
     if CONFIG_KEY in sd:
         saved = AdaMatcherConfig.from_dict(json.loads(str(sd.pop(CONFIG_KEY))))
@@ -212,6 +222,27 @@ def load_official(
         cfg = dataclasses.replace(cfg or AdaMatcherConfig(), **mine)
     model = nnx.eval_shape(lambda: AdaMatcher(cfg))  # no random init: every value is overwritten
     return load_official_into(model, sd, source=os.fspath(path))
+
+
+def run_checkpoint(path) -> tuple[str | None, int | None]:
+    """(run directory, step) when `path` names a train.py checkpoint, else (None, None).
+
+    `RUN@STEP` (RUN a directory with checkpoints/, STEP digits) is that step; a run directory with
+    checkpoints/ but no model.npz (a run still training) is its latest checkpoint. An
+    existing file, or a finished run's directory, is not a checkpoint (its weights file is read)."""
+    s = os.fspath(path)
+    if os.path.isfile(s):
+        return None, None
+    head, at, tail = s.rpartition("@")
+    if at and tail.isdigit() and os.path.isdir(os.path.join(head, "checkpoints")):
+        return head, int(tail)
+    if at and tail.isdigit() and os.path.isdir(head):
+        raise FileNotFoundError(f"{s}: {head} is not a train.py run directory (no checkpoints/ in it)")
+    ckpts = os.path.join(s, "checkpoints")
+    if os.path.isdir(ckpts) and not os.path.isfile(os.path.join(s, "model.npz")):
+        steps = sorted(int(d) for d in os.listdir(ckpts) if d.isdigit())
+        return s, (steps[-1] if steps else None)
+    return None, None
 
 
 def save_npz(model: AdaMatcher, path: str | os.PathLike, *, with_config: bool = True) -> None:

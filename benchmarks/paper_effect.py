@@ -52,8 +52,12 @@ def _weights(spec: str, step: int | None):
 def _checkpoint_weights(run: Path, step: int) -> Path:
     """model.npz of checkpoint `step` of a run (written next to it once)."""
     out = run / f"model_step{step}.npz"
-    if out.exists():
-        return out
+    if not out.exists():
+        from adamatcher_jax.convert import save_npz
+        from adamatcher_jax.training.checkpoint import checkpoint_model
+
+        save_npz(checkpoint_model(run, step), out)
+    return out
     from flax import nnx
 
     from adamatcher_jax.convert import save_npz

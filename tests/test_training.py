@@ -114,6 +114,43 @@ def test_incompatible_or_corrupt_checkpoint_is_refused(runs, tmp_path):
         _restore(cfg, broken)
 
 
+def test_weights_from_a_run_checkpoint(runs, tmp_path, capsys):
+    """`RUN@STEP` (and a run still training: its latest checkpoint) load as weights everywhere
+    load_official does (Matcher, the CLI's --weights, convert)."""
+    import shutil
+
+    from adamatcher_jax.cli import main
+    from adamatcher_jax.convert import export_official, load_official
+
+    _, a, _ = runs
+
+    def arrays(weights):
+        return export_official(load_official(weights))
+
+    def same(x, y):
+        return x.keys() == y.keys() and all(np.array_equal(x[k], y[k]) for k in x)
+
+    last = arrays(f"{a}@4")
+    with np.load(a / "model.npz") as z:
+        assert same(last, {k: z[k] for k in z.files if not k.startswith("__")})
+    mid = arrays(f"{a}@2")
+    assert not same(mid, last)  # step 2's own weights, not the newest file
+    live = tmp_path / "live"  # a run without model.npz yet: the latest checkpoint
+    shutil.copytree(a / "checkpoints", live / "checkpoints")
+    assert same(arrays(live), last)
+    assert load_official(f"{a}@2").cfg == load_official(a / "model.npz").cfg  # the run's saved config
+
+    with pytest.raises(FileNotFoundError, match=r"no checkpoint 3 \(checkpoints: 2, 4\)"):
+        load_official(f"{a}@3")
+    with pytest.raises(FileNotFoundError, match="not a train.py run directory"):
+        load_official(f"{tmp_path}@1")
+    out = tmp_path / "w.npz"
+    assert main(["convert", f"{a}@2", str(out)]) == 0
+    assert same(arrays(out), mid)
+    assert main(["convert", f"{a}@7", str(out)]) == 2
+    assert "no checkpoint 7 (checkpoints: 2, 4)" in capsys.readouterr().err
+
+
 def test_train_cli_config_and_errors(tmp_path):
     run = [sys.executable, str(REPO / "train.py"), "--config", str(REPO / "configs" / "tiny_smoke.json"), "--out", str(tmp_path)]
     p = subprocess.run(run + ["--set", "train.steps=3", "--print-config"], capture_output=True, text=True)

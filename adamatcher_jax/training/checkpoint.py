@@ -71,6 +71,38 @@ class Checkpointer:
         return out["state"], out["data"], saved_cfg
 
 
+def checkpoint_model(run, step: int | None = None):
+    """The model (eval mode) of checkpoint `step` (default: the latest) of a train.py run directory.
+
+    The model and optimizer are rebuilt from the checkpoint's own saved config, so no config file
+    is needed. A missing run or step is a FileNotFoundError naming the run and the steps it holds;
+    an unreadable checkpoint a TrainCheckpointError."""
+    from flax import nnx
+
+    from ..nn.model import AdaMatcher
+    from .run_config import RunConfig
+    from .step import init_state, make_optimizer
+
+    run = Path(run)
+    ckpts = run / "checkpoints"
+    if not ckpts.is_dir():
+        raise FileNotFoundError(f"{run} is not a train.py run directory (no checkpoints/ in it)")
+    have = sorted(int(d.name) for d in ckpts.iterdir() if d.name.isdigit())
+    if not have:
+        raise FileNotFoundError(f"{run}: no checkpoint in {ckpts} yet")
+    step = have[-1] if step is None else int(step)
+    cfg_path = ckpts / str(step) / "config.json"
+    if step not in have or not cfg_path.exists():
+        raise FileNotFoundError(f"{run}: no checkpoint {step} (checkpoints: {', '.join(map(str, have))})")
+    saved = json.loads(cfg_path.read_text())
+    cfg = RunConfig.from_dict(saved)
+    gd, like = init_state(AdaMatcher(cfg.model_config(), rngs=nnx.Rngs(0)), make_optimizer(cfg.optim))
+    state, _, _ = Checkpointer(ckpts).restore(like, saved, step=step)
+    model = nnx.merge(gd, state.params, state.rest)
+    model.eval()
+    return model
+
+
 def _normalized(saved: dict) -> dict:
     """A saved config with today's defaults filled in (a run written before a field existed, or
     before the typed config, still resumes when its values are the same)."""
