@@ -56,7 +56,11 @@ def _checkpoint_weights(run: Path, step: int) -> Path:
         from adamatcher_jax.convert import save_npz
         from adamatcher_jax.training.checkpoint import checkpoint_model
 
-        save_npz(checkpoint_model(run, step), out)
+        try:
+            model = checkpoint_model(run, step)
+        except FileNotFoundError as e:
+            raise SystemExit(str(e)) from None
+        save_npz(model, out)
     return out
     from flax import nnx
 

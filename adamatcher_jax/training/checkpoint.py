@@ -85,15 +85,12 @@ def checkpoint_model(run, step: int | None = None):
 
     run = Path(run)
     ckpts = run / "checkpoints"
-    if not ckpts.is_dir():
-        raise FileNotFoundError(f"{run} is not a train.py run directory (no checkpoints/ in it)")
-    have = sorted(int(d.name) for d in ckpts.iterdir() if d.name.isdigit())
-    if not have:
-        raise FileNotFoundError(f"{run}: no checkpoint in {ckpts} yet")
-    step = have[-1] if step is None else int(step)
+    have = sorted(int(d.name) for d in ckpts.iterdir() if d.name.isdigit()) if ckpts.is_dir() else []
+    step = (have[-1] if have else None) if step is None else int(step)
     cfg_path = ckpts / str(step) / "config.json"
     if step not in have or not cfg_path.exists():
-        raise FileNotFoundError(f"{run}: no checkpoint {step} (checkpoints: {', '.join(map(str, have))})")
+        which = "" if step is None else f" {step}"
+        raise FileNotFoundError(f"{run}: no checkpoint{which} (checkpoints: {', '.join(map(str, have)) or 'none'})")
     saved = json.loads(cfg_path.read_text())
     cfg = RunConfig.from_dict(saved)
     gd, like = init_state(AdaMatcher(cfg.model_config(), rngs=nnx.Rngs(0)), make_optimizer(cfg.optim))
