@@ -238,9 +238,10 @@ def run_checkpoint(path) -> tuple[str | None, int | None]:
         return head, int(tail)
     if at and tail.isdigit() and os.path.isdir(head):
         raise FileNotFoundError(f"{s}: {head} is not a train.py run directory (no checkpoints/ in it)")
-    ckpts = os.path.join(s, "checkpoints")
-    if os.path.isdir(ckpts) and not os.path.isfile(os.path.join(s, "model.npz")):
-        steps = sorted(int(d) for d in os.listdir(ckpts) if d.isdigit())
+    if os.path.isdir(os.path.join(s, "checkpoints")) and not os.path.isfile(os.path.join(s, "model.npz")):
+        from .training.checkpoint import checkpoint_steps
+
+        steps = checkpoint_steps(s)
         return s, (steps[-1] if steps else None)
     return None, None
 

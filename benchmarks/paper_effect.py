@@ -62,26 +62,6 @@ def _checkpoint_weights(run: Path, step: int) -> Path:
             raise SystemExit(str(e)) from None
         save_npz(model, out)
     return out
-    from flax import nnx
-
-    from adamatcher_jax.convert import save_npz
-    from adamatcher_jax.nn.model import AdaMatcher
-    from adamatcher_jax.training.checkpoint import Checkpointer
-    from adamatcher_jax.training.run_config import RunConfig
-    from adamatcher_jax.training.step import init_state, make_optimizer
-
-    cfg_path = run / "checkpoints" / str(step) / "config.json"
-    if not cfg_path.exists():
-        have = sorted(int(d.name) for d in (run / "checkpoints").glob("*") if d.name.isdigit())
-        raise SystemExit(f"{run}: no checkpoint {step} (checkpoints: {', '.join(map(str, have)) or 'none'})")
-    saved = json.loads(cfg_path.read_text())
-    cfg = RunConfig.from_dict(saved)
-    gd, like = init_state(AdaMatcher(cfg.model_config(), rngs=nnx.Rngs(0)), make_optimizer(cfg.optim))
-    state, _, _ = Checkpointer(run / "checkpoints").restore(like, saved, step=step)
-    model = nnx.merge(gd, state.params, state.rest)
-    model.eval()
-    save_npz(model, out)
-    return out
 
 
 def _thresholds(t: float | None) -> dict:

@@ -71,6 +71,12 @@ class Checkpointer:
         return out["state"], out["data"], saved_cfg
 
 
+def checkpoint_steps(run) -> list[int]:
+    """The steps of the checkpoints a train.py run directory holds (sorted; [] without any)."""
+    ckpts = Path(run) / "checkpoints"
+    return sorted(int(d.name) for d in ckpts.iterdir() if d.name.isdigit()) if ckpts.is_dir() else []
+
+
 def checkpoint_model(run, step: int | None = None):
     """The model (eval mode) of checkpoint `step` (default: the latest) of a train.py run directory.
 
@@ -85,7 +91,7 @@ def checkpoint_model(run, step: int | None = None):
 
     run = Path(run)
     ckpts = run / "checkpoints"
-    have = sorted(int(d.name) for d in ckpts.iterdir() if d.name.isdigit()) if ckpts.is_dir() else []
+    have = checkpoint_steps(run)
     step = (have[-1] if have else None) if step is None else int(step)
     cfg_path = ckpts / str(step) / "config.json"
     if step not in have or not cfg_path.exists():
