@@ -120,13 +120,15 @@ def steps_on_one_pair(model_cfg, images, steps: int = 4):
 
     from adamatcher_jax import AdaMatcher
     from adamatcher_jax.training.data import SyntheticConfig, SyntheticPairs, batches, list_images
-    from adamatcher_jax.training.step import OptimConfig, init_state, make_optimizer, make_train_step
+    from adamatcher_jax.training.step import OptimConfig, compiled_step, init_state, make_optimizer
 
     src = SyntheticPairs(list_images(images), SyntheticConfig(size=256), seed=0)
     batch = next(batches(src, 1, num_threads=1))
     tx = make_optimizer(OptimConfig(lr=1e-3, warmup_steps=0))
     gd, state = init_state(AdaMatcher(model_cfg, rngs=nnx.Rngs(0)), tx)
-    step = jax.jit(make_train_step(gd, tx), donate_argnums=0)
+    # the step `train()` compiles for configs/tiny_smoke.json (same program and compiler options):
+    # for the tiny preset it comes from the persistent compilation cache
+    step = compiled_step(gd, tx, None)
     losses, norms = [], []
     for _ in range(steps):
         state, m = step(state, batch, jax.random.key(0))

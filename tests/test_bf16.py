@@ -14,7 +14,7 @@ from adamatcher_jax.api import functional
 from adamatcher_jax.bundled import DEFAULT_MODEL
 from adamatcher_jax.convert import load_official
 from adamatcher_jax.training.data import SyntheticConfig, SyntheticPairs, batches, list_images
-from adamatcher_jax.training.step import OptimConfig, init_state, make_optimizer, make_train_step
+from adamatcher_jax.training.step import OptimConfig, compiled_step, init_state, make_optimizer
 
 from .conftest import DATA, require
 
@@ -70,7 +70,7 @@ def test_bf16_training_step():
     losses = []
     for dt in ("float32", "bfloat16"):
         gd, st = init_state(AdaMatcher(tiny(compute_dtype=dt), rngs=nnx.Rngs(0)), tx)
-        step = jax.jit(make_train_step(gd, tx), donate_argnums=0)  # float32: the compiled step of test_training
+        step = compiled_step(gd, tx, None)  # float32: the compiled step of test_training (from the cache)
         new, m = step(st, pair, jax.random.key(0))
         assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(new.params))
         assert np.isfinite(float(m["loss"])) and float(m["grad_norm"]) > 0

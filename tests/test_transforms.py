@@ -1,5 +1,7 @@
 """jit == eager, vmap == loop, no retracing, gradients finite and flowing through the expectation."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -93,22 +95,6 @@ def test_vmap_with_batch_axis_keeps_one_canvas_and_equals_loop(tiny_model, jitte
         _assert_tree_close(jax.tree.map(lambda x, i=i: x[i], batched), single)
 
 
-def test_no_retrace_for_same_shapes(tiny_model):
-    apply, var = functional(tiny_model)
-    traces = []
-
-    def counted(v, a, b):
-        traces.append(1)
-        return apply(v, a, b)
-
-    f = jax.jit(counted)
-    for seed in range(3):
-        jax.block_until_ready(f(var, *_images(seed)))
-    assert len(traces) == 1
-    jax.block_until_ready(f(var, *_images(0, 96, 128)))
-    assert len(traces) == 2  # a new shape compiles once more
-
-
 def test_different_sizes(jitted):
     _, f, var = jitted
     im0, _ = _images(0, 64, 96)
@@ -116,6 +102,25 @@ def test_different_sizes(jitted):
     out = f(var, im0, im1)
     assert out.covisibility0.shape == (8, 12) and out.covisibility1.shape == (12, 8)
     assert out.keypoints0.shape == (64, 2)
+
+
+def test_no_retrace_for_same_shapes(tiny_model):
+    apply, var = functional(tiny_model)
+    traces = []
+
+    @functools.wraps(apply)  # the same program as `jitted` (its name too): the executables of the
+    def counted(v, a, b):  # tests above come from the persistent compilation cache
+        traces.append(1)
+        return apply(v, a, b)
+
+    f = jax.jit(counted)
+    for seed in range(3):
+        jax.block_until_ready(f(var, *_images(seed)))
+    assert len(traces) == 1
+    im0, _ = _images(0, 64, 96)
+    _, im1 = _images(0, 96, 64)
+    jax.block_until_ready(f(var, im0, im1))  # the shapes of test_different_sizes
+    assert len(traces) == 2  # a new shape traces (and compiles) once more
 
 
 def test_gradients_finite_tiny(tiny_model):
