@@ -195,7 +195,8 @@ def one(tmp_path_factory):
 @pytest.fixture(scope="module")
 def two(tmp_path_factory):
     """2 steps of 2 processes (1 CPU device each, gloo collectives), each reading its own pair of
-    every batch."""
+    every batch. (Each 2-process run compiles its step on process 1 again: on CPU its persistent
+    cache key differs from process 0's, and only process 0 writes the cache; distributed.py.)"""
     run = tmp_path_factory.mktemp("two")
     _train(run, 2, processes=2)
     return run

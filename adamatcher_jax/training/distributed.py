@@ -14,6 +14,12 @@ once) and restored by all; logs, TensorBoard and model.npz by process 0 only.
 Configuration: `initialize(coordinator, num_processes, process_id)` or the environment variables
 JAX_COORDINATOR_ADDRESS (host:port of process 0), JAX_NUM_PROCESSES, JAX_PROCESS_ID; CPU
 processes talk through gloo collectives.
+
+Compilation cache: JAX's persistent cache is written by process 0 only, and on CPU (jax 0.10.2,
+measured) the cache key includes a topology fingerprint that differs per process, so every
+process but 0 compiles the step again at each launch (about 45 s for the tiny preset on one core
+here) while process 0 loads it; `jax_share_binary_between_hosts` cannot help there (it shares
+under the differing keys). Expect that start-up cost on restarts.
 """
 
 from __future__ import annotations
