@@ -77,7 +77,7 @@ def test_one_to_one_training_steps_lower_the_loss_and_the_model_matches():
     # inference of the trained ablation: direction 0, only valid finite matches
     trained = nnx.merge(gd, state.params, state.rest)
     trained.eval()
-    out = trained(jnp.asarray(batch["image0"][0]), jnp.asarray(batch["image1"][0]))
+    out = jax.jit(lambda a, b: trained(a, b))(jnp.asarray(batch["image0"][0]), jnp.asarray(batch["image1"][0]))  # eager: 3x slower
     assert int(out.direction) == 0 and np.isfinite(np.asarray(out.keypoints0)).all()
 
 
