@@ -54,9 +54,13 @@ def compare(name, new, m, lead=False):
     }}
 """
 
-STEPS = """
+SHARD_MAP = """
 new, m = compiled_step(gd, tx, mesh, mode="shard_map", donate=False)(replicate(state, mesh), shard_batch(batch, mesh), key)
 compare("shard_map", new, m)
+print(json.dumps(res))
+"""
+
+PMAP = """
 new, m = compiled_step(gd, tx, mesh, mode="pmap", donate=False)(pmap_replicate(state, 2), pmap_batch(batch, 2), key)
 compare("pmap", new, m, lead=True)
 print(json.dumps(res))
@@ -70,13 +74,6 @@ def _run(body, tmp_path):
     p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env)
     assert p.returncode == 0, p.stderr[-3000:]
     return json.loads(p.stdout.strip().splitlines()[-1])
-
-
-@pytest.fixture(scope="module")
-def stepped(tmp_path_factory):
-    """The single-device step, the shard_map step and the pmap step on one global batch, in one
-    process (one interpreter start, model and batch built once)."""
-    return _run(STEPS, tmp_path_factory.mktemp("steps"))
 
 
 def _check(r):
@@ -93,15 +90,16 @@ def _check(r):
     assert r["grad_rel_diff"] <= 3e-3 and r["stats_abs_diff"] <= 1e-5, r
 
 
-def test_shard_map_step_equals_single_device(stepped):
+def test_shard_map_step_equals_single_device(tmp_path):
     """The `axis_name` step (gradients, metrics and BatchNorm statistics averaged over the axis;
     per-pair random draws by global pair index) under shard_map ..."""
-    _check(stepped["shard_map"])
+    _check(_run(SHARD_MAP, tmp_path)["shard_map"])
 
 
-def test_pmap_step_equals_single_device(stepped):
-    """... and under jax.pmap."""
-    _check(stepped["pmap"])
+def test_pmap_step_equals_single_device(tmp_path):
+    """... and under jax.pmap (the single-device reference comes from the compilation cache).
+    (Two processes, not one for both: together they take over the 2-minute limit of one test.)"""
+    _check(_run(PMAP, tmp_path)["pmap"])
 
 
 def _free_port() -> int:
