@@ -127,7 +127,7 @@ def steps_on_one_pair(model_cfg, images, steps: int = 4):
     tx = make_optimizer(OptimConfig(lr=1e-3, warmup_steps=0))
     gd, state = init_state(AdaMatcher(model_cfg, rngs=nnx.Rngs(0)), tx)
     # the step `train()` compiles for configs/tiny_smoke.json (same program and compiler options):
-    # for the tiny preset it comes from the persistent compilation cache
+    # for the tiny preset it comes from the persistent compilation cache once a train() ran
     step = compiled_step(gd, tx, None)
     losses, norms = [], []
     for _ in range(steps):

@@ -7,6 +7,7 @@ import pytest
 from flax import nnx
 
 from adamatcher_jax import AdaMatcher, tiny
+from adamatcher_jax.api import functional
 from adamatcher_jax.losses import dual_softmax_loss
 from adamatcher_jax.matching import assignment, refinement
 from adamatcher_jax.supervision import homography_ground_truth, one_to_one_targets
@@ -77,7 +78,8 @@ def test_one_to_one_training_steps_lower_the_loss_and_the_model_matches():
     # inference of the trained ablation: direction 0, only valid finite matches
     trained = nnx.merge(gd, state.params, state.rest)
     trained.eval()
-    out = jax.jit(lambda a, b: trained(a, b))(jnp.asarray(batch["image0"][0]), jnp.asarray(batch["image1"][0]))  # eager: 3x slower
+    apply, variables = functional(trained)  # jitted: the eager call took 3x longer
+    out = jax.jit(apply)(variables, jnp.asarray(batch["image0"][0]), jnp.asarray(batch["image1"][0]))
     assert int(out.direction) == 0 and np.isfinite(np.asarray(out.keypoints0)).all()
 
 
