@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
+from jax import lax
 
 from .layers import layer_norm, linear
 
@@ -33,16 +35,40 @@ def linear_attention(q, k, v, q_mask=None, kv_mask=None, eps: float = 1e-6, *, s
         v = v * m
     s = v.shape[-3]
     v = v / s
+    if not short:
+        out, z = _block_diagonal(qf, kf, v, eps)
+        return out * z[..., None] * s
     ksum = jnp.sum(kf, axis=-3)
-    if short:
-        kv = jnp.sum(kf[..., :, :, :, None] * v[..., :, :, None, :], axis=-4)  # [..., H, D, V]
-        z = 1.0 / (jnp.sum(qf * ksum[..., None, :, :], axis=-1) + eps)
-        out = jnp.sum(qf[..., :, :, :, None] * kv[..., None, :, :, :], axis=-2)
-    else:
-        kv = jnp.einsum("...shd,...shv->...hdv", kf, v)
-        z = 1.0 / (jnp.einsum("...lhd,...hd->...lh", qf, ksum) + eps)
-        out = jnp.einsum("...lhd,...hdv->...lhv", qf, kv)
+    kv = jnp.sum(kf[..., :, :, :, None] * v[..., :, :, None, :], axis=-4)  # [..., H, D, V]
+    z = 1.0 / (jnp.sum(qf * ksum[..., None, :, :], axis=-1) + eps)
+    out = jnp.sum(qf[..., :, :, :, None] * kv[..., None, :, :, :], axis=-2)
     return out * z[..., None] * s
+
+
+def _block_diagonal(qf, kf, v, eps):
+    """The per-head contractions of `linear_attention` as full-width matmuls over all heads.
+
+    KV of every (head, other head) pair is one [H*D, H*V] matmul over the tokens, masked to its
+    block diagonal (the products of one head); the output and the normaliser are matmuls of the
+    queries' [L, H*D] rows with that matrix and with the block-diagonal key sums. H times the
+    FLOPs of the per-head form, but no [..., H, D, S] transposes and no batch of tiny matmuls:
+    XLA CPU runs it faster for the model's head counts (docs/NOTES.md, session 26). The masked
+    products are exact zeros, so only the summation order differs from the per-head einsums.
+    Returns (out [..., L, H, V], z [..., L, H])."""
+    *_, h, d = qf.shape
+    vd = v.shape[-1]
+    lead = qf.ndim - 3
+    batch = (tuple(range(lead)),) * 2
+    qf = qf.reshape(*qf.shape[:-2], h * d)
+    kf = kf.reshape(*kf.shape[:-2], h * d)
+    v = v.reshape(*v.shape[:-2], h * vd)
+    heads = np.kron(np.eye(h, dtype=np.float32), np.ones((d, 1), np.float32))  # [H*D, H]: row -> its head
+    kv = lax.dot_general(kf, v, (((lead,), (lead,)), batch))  # [..., H*D, H*V]
+    kv = kv * jnp.asarray(np.kron(np.eye(h, dtype=np.float32), np.ones((d, vd), np.float32)), kv.dtype)  # same-head blocks
+    ksum = jnp.sum(kf, axis=-2)[..., :, None] * jnp.asarray(heads, kf.dtype)  # [..., H*D, H]
+    z = 1.0 / (lax.dot_general(qf, ksum, (((lead + 1,), (lead,)), batch)) + eps)
+    out = lax.dot_general(qf, kv, (((lead + 1,), (lead,)), batch))
+    return out.reshape(*out.shape[:-1], h, vd), z
 
 
 def _heads(x, nhead):
