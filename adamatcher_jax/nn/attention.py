@@ -34,12 +34,13 @@ def linear_attention(q, k, v, q_mask=None, kv_mask=None, eps: float = 1e-6, *, s
         kf = kf * m
         v = v * m
     s = v.shape[-3]
-    v = v / s
     if not short:
-        out, z = _block_diagonal(qf, kf, v, eps)
+        out, z = _block_diagonal(qf, kf, v / s, eps)
         return out * z[..., None] * s
     ksum = jnp.sum(kf, axis=-3)
-    kv = jnp.sum(kf[..., :, :, :, None] * v[..., :, :, None, :], axis=-4)  # [..., H, D, V]
+    # V / S applied to the sums, not to V: XLA CPU recomputes a scaled operand inside this
+    # reduction for every output (19 vs 2 ms at the outdoor fine shapes); rounding differs only
+    kv = jnp.sum(kf[..., :, :, :, None] * v[..., :, :, None, :], axis=-4) / s  # [..., H, D, V]
     z = 1.0 / (jnp.sum(qf * ksum[..., None, :, :], axis=-1) + eps)
     out = jnp.sum(qf[..., :, :, :, None] * kv[..., None, :, :, :], axis=-2)
     return out * z[..., None] * s
