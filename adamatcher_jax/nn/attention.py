@@ -19,11 +19,13 @@ def linear_attention(q, k, v, q_mask=None, kv_mask=None, eps: float = 1e-6, *, s
 
     q: [..., L, H, D]; k, v: [..., S, H, D]; masks [..., L] / [..., S] (bool). A masked query gets 0.
     `V / S ... * S` mirrors the official code (they cancel except for rounding and eps).
-    short: contract with broadcast products and sums instead of batched matmuls. For many short
-    sequences (the fine stage's 5x5 windows) XLA CPU runs the [..., H] batch of tiny matmuls
-    slowly: the forward is 2.7x faster this way at the outdoor fine shapes (1000 windows, 8 heads
-    of 16), equal up to summation order (~3e-7 relative); its reverse pass is slower, so
-    differentiated code keeps the matmul form (docs/NOTES.md, session 8).
+    The default form runs the per-head contractions as block-diagonal full-width matmuls
+    (`_block_diagonal`). short: contract with broadcast products and sums instead. For many short
+    sequences (the fine stage's 5x5 windows) XLA CPU runs small matmuls slowly: the forward is
+    several times faster this way at the outdoor fine shapes (512 windows, 8 heads of 16: 7 ms,
+    against 43 for the block-diagonal form and 29 with V scaled before the sums), equal up to summation
+    order (~3e-7 relative); its reverse pass is slower, so differentiated code keeps the matmul
+    form (docs/NOTES.md, sessions 8 and 26).
     """
     qf = jax.nn.elu(q) + 1.0
     kf = jax.nn.elu(k) + 1.0
