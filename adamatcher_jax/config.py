@@ -52,8 +52,10 @@ class AdaMatcherConfig:
     # samples (data dependent); it runs on the smallest canvas >= nW with masks, so the result is exact
     # for every scale and the cost follows the scale. Must start at 5 and reach floor(5*max_scale).
     fine_canvas_sizes: tuple[int, ...] = (5, 6, 7, 9, 12, 16, 20, 25)
-    fine_chunk: int = 512  # matches refined per step of the inference loop (only chunks holding
-    # valid matches are computed); the differentiable path refines every slot at once.
+    fine_chunk: int = 128  # matches refined per step of the inference loop (only chunks holding
+    # valid matches are computed, so up to chunk - 1 padding slots are refined); the differentiable
+    # path refines every slot at once. Bitwise the same matches for any chunk; 128 instead of 512:
+    # outdoor forward 3 % faster at 640x640, 1.6 % at 832x832 (docs/NOTES.md, session 27).
     precision: str = "highest"  # jax.default_matmul_precision for every matmul/conv (parity needs f32)
     # "float32" (parity) or "bfloat16": convolutions, linear layers and norms compute in bf16
     # (parameters and BatchNorm statistics stay float32); similarities, softmaxes, the co-visibility

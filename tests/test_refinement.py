@@ -226,3 +226,38 @@ def test_linear_attention_short_form_equals_matmul_form(shape):
         want = linear_attention(q, k, v, *masks)
         got = linear_attention(q, k, v, *masks, short=True)
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-6, atol=2e-6 * float(jnp.max(jnp.abs(want))))
+
+
+@pytest.mark.parametrize("scale", [1.0, 2.3])
+def test_inference_loop_is_independent_of_the_chunk_size(scale):
+    """The inference loop refines chunk by chunk and stops after the last chunk holding valid
+    slots: every chunk size gives the same offsets on the valid slots (the default changed
+    512 -> 128 on this), and chunks past the valid ones stay unrefined (zeros)."""
+    from flax import nnx
+
+    from adamatcher_jax.nn.fine import FineModule, FinePair
+
+    d, dc, k, n_valid = 16, 32, 64, 37
+    fine = FineModule(dc, d, 4, 4, rngs=nnx.Rngs(0))
+    keys = jax.random.split(jax.random.PRNGKey(1), 6)
+    pair = FinePair(
+        jax.random.normal(keys[0], (24, 32, d)),
+        jax.random.normal(keys[1], (24, 32, d)),
+        jax.random.normal(keys[2], (48, dc)),
+        jax.random.normal(keys[3], (48, dc)),
+        8,
+        8,
+    )
+    cell0 = jax.random.randint(keys[4], (k,), 0, 48)
+    cell1 = jax.random.randint(keys[5], (k,), 0, 48)
+
+    def run(chunk):
+        out = fine.refine(pair, cell0, cell1, jnp.int32(1), jnp.float32(scale), jnp.int32(n_valid), canvas_sizes=(5, 12), chunk=chunk)
+        return np.asarray(out.rel), np.asarray(out.std)
+
+    rel8, std8 = run(8)
+    rel64, std64 = run(64)
+    np.testing.assert_allclose(rel8[:n_valid], rel64[:n_valid], rtol=1e-5, atol=1e-6)  # summation order only
+    np.testing.assert_allclose(std8[:n_valid], std64[:n_valid], rtol=1e-5, atol=1e-6)
+    assert np.all(rel8[40:] == 0) and np.all(std8[40:] == 0)  # 5 chunks of 8 hold the 37 valid slots
+    assert np.all(std64 > 0)  # one chunk of 64: all slots refined
