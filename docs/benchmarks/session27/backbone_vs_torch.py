@@ -60,49 +60,11 @@ def run_jax(case: str, reps: int, out_dir: str) -> dict:
 def run_torch(case: str, reps: int, out_dir: str) -> dict:
     import numpy as np
     import torch
-    import torch.nn.functional as F
-    from torch import nn
 
     torch.set_num_threads(2)
 
-    class Block(nn.Module):
-        def __init__(self, i, o, stride):
-            super().__init__()
-            self.conv1, self.bn1 = nn.Conv2d(i, o, 3, stride, 1, bias=False), nn.BatchNorm2d(o)
-            self.conv2, self.bn2 = nn.Conv2d(o, o, 3, 1, 1, bias=False), nn.BatchNorm2d(o)
-            self.downsample = None if stride == 1 else nn.Sequential(nn.Conv2d(i, o, 1, stride, bias=False), nn.BatchNorm2d(o))
-
-        def forward(self, x):
-            y = self.bn2(self.conv2(F.relu(self.bn1(self.conv1(x)))))
-            return F.relu((x if self.downsample is None else self.downsample(x)) + y)
-
-    class FPN(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.conv1, self.bn1 = nn.Conv2d(3, 128, 7, 2, 3, bias=False), nn.BatchNorm2d(128)
-            self.layer1 = nn.Sequential(Block(128, 128, 1), Block(128, 128, 1))
-            self.layer2 = nn.Sequential(Block(128, 196, 2), Block(196, 196, 1))
-            self.layer3 = nn.Sequential(Block(196, 256, 2), Block(256, 256, 1))
-            self.layer3_outconv = nn.Conv2d(256, 256, 1, bias=False)
-            self.layer2_outconv = nn.Conv2d(196, 256, 1, bias=False)
-            self.layer2_outconv2 = nn.Sequential(
-                nn.Conv2d(256, 256, 3, 1, 1, bias=False), nn.BatchNorm2d(256), nn.LeakyReLU(), nn.Conv2d(256, 196, 3, 1, 1, bias=False)
-            )
-            self.layer1_outconv = nn.Conv2d(128, 196, 1, bias=False)
-            self.layer1_outconv2 = nn.Sequential(
-                nn.Conv2d(196, 196, 3, 1, 1, bias=False), nn.BatchNorm2d(196), nn.LeakyReLU(), nn.Conv2d(196, 128, 3, 1, 1, bias=False)
-            )
-
-        def forward(self, x):
-            x1 = self.layer1(F.relu(self.bn1(self.conv1(x))))
-            x2 = self.layer2(x1)
-            f8 = self.layer3_outconv(self.layer3(x2))
-
-            def up(t):
-                return F.interpolate(t, scale_factor=2.0, mode="bilinear", align_corners=True)
-
-            f4 = self.layer2_outconv2(self.layer2_outconv(x2) + up(f8))
-            return f8, self.layer1_outconv2(self.layer1_outconv(x1) + up(f4))
+    sys.path.insert(0, str(HERE))
+    from torch_fpn import FPN
 
     m = FPN().eval()
     z = np.load(REPO.parent / "shared" / "reference" / "weights.npz")

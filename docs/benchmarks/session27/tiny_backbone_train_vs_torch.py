@@ -66,52 +66,13 @@ def run_jax(reps: int) -> dict:
 def run_torch(reps: int) -> dict:
     import numpy as np
     import torch
-    import torch.nn.functional as F
-    from torch import nn
 
     torch.set_num_threads(2)
 
-    class Block(nn.Module):
-        def __init__(self, i, o, stride):
-            super().__init__()
-            self.conv1, self.bn1 = nn.Conv2d(i, o, 3, stride, 1, bias=False), nn.BatchNorm2d(o)
-            self.conv2, self.bn2 = nn.Conv2d(o, o, 3, 1, 1, bias=False), nn.BatchNorm2d(o)
-            self.ds = None if stride == 1 else nn.Sequential(nn.Conv2d(i, o, 1, stride, bias=False), nn.BatchNorm2d(o))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from torch_fpn import FPN
 
-        def forward(self, x):
-            y = self.bn2(self.conv2(F.relu(self.bn1(self.conv1(x)))))
-            return F.relu((x if self.ds is None else self.ds(x)) + y)
-
-    c1, c2, c3 = DIMS
-
-    class FPN(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.conv1, self.bn1 = nn.Conv2d(3, C0, 7, 2, 3, bias=False), nn.BatchNorm2d(C0)
-            self.l1 = nn.Sequential(Block(C0, c1, 1), Block(c1, c1, 1))
-            self.l2 = nn.Sequential(Block(c1, c2, 2), Block(c2, c2, 1))
-            self.l3 = nn.Sequential(Block(c2, c3, 2), Block(c3, c3, 1))
-            self.o3, self.o2 = nn.Conv2d(c3, c3, 1, bias=False), nn.Conv2d(c2, c3, 1, bias=False)
-            self.o2b = nn.Sequential(
-                nn.Conv2d(c3, c3, 3, 1, 1, bias=False), nn.BatchNorm2d(c3), nn.LeakyReLU(), nn.Conv2d(c3, c2, 3, 1, 1, bias=False)
-            )
-            self.o1 = nn.Conv2d(c1, c2, 1, bias=False)
-            self.o1b = nn.Sequential(
-                nn.Conv2d(c2, c2, 3, 1, 1, bias=False), nn.BatchNorm2d(c2), nn.LeakyReLU(), nn.Conv2d(c2, c1, 3, 1, 1, bias=False)
-            )
-
-        def forward(self, x):
-            x1 = self.l1(F.relu(self.bn1(self.conv1(x))))
-            x2 = self.l2(x1)
-            f8 = self.o3(self.l3(x2))
-
-            def up(t):
-                return F.interpolate(t, scale_factor=2.0, mode="bilinear", align_corners=True)
-
-            f4 = self.o2b(self.o2(x2) + up(f8))
-            return f8, self.o1b(self.o1(x1) + up(f4))
-
-    m = FPN().train()
+    m = FPN(C0, DIMS).train()
     x = torch.from_numpy(images()).permute(0, 3, 1, 2).contiguous()
 
     def step():
