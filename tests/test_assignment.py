@@ -158,3 +158,35 @@ def test_dense_proposals_follow_the_official_rule(threshold):
         assert valid.sum() >= 5
         np.testing.assert_array_equal(np.asarray(partner)[valid], partner_want[valid])
         np.testing.assert_array_equal(np.asarray(score)[valid], pm[partner_want[valid], np.flatnonzero(valid)])
+
+
+@pytest.mark.parametrize("threshold", [0.5, 0.7])
+def test_dense_proposals_row_limit_with_many_candidates_and_ties(threshold):
+    """Rows with far more than k columns above the threshold, many of them tied: the rank among a
+    row's candidates (>= 0.5) selects exactly the official top-k (lower column index first among
+    equal values, as `lax.top_k`), in both layouts, with column masks and non-co-visible rows."""
+    rng = np.random.default_rng(7)
+    lr, lc, k = 6, 150, 5
+    peak_row = rng.integers(0, lr, lc)
+    peak = rng.choice(np.float32([0.6, 0.75, 0.75, 0.9]), lc)  # ties within rows
+    p = np.zeros((lr, lc), np.float32)
+    for j in range(lc):
+        rest = rng.dirichlet(np.ones(lr - 1)).astype(np.float32) * (1 - peak[j])
+        p[np.arange(lr) != peak_row[j], j] = rest
+        p[peak_row[j], j] = peak[j]
+    cov = np.array([True, True, False, True, True, True])
+    cm = rng.uniform(size=lc) > 0.15
+    pm = p * cm[None, :]
+    top = np.argsort(-pm, axis=1, kind="stable")[:, :k]
+    want = np.zeros(lc, bool)
+    for i in np.flatnonzero(cov):
+        want[top[i][pm[i, top[i]] > threshold]] = True
+    assert np.bincount(peak_row[(peak > threshold) & cm], minlength=lr).min() > k  # the limit binds in every row
+    for transposed in (False, True):
+        arg = jnp.asarray(p.T if transposed else p)
+        partner, score, valid = assign.dense_proposals(arg, jnp.asarray(cov), jnp.asarray(cm), k, threshold, transposed=transposed)
+        valid = np.asarray(valid)
+        np.testing.assert_array_equal(valid, want)
+        np.testing.assert_array_equal(np.asarray(partner)[valid], peak_row[valid])
+        np.testing.assert_array_equal(np.asarray(score)[valid], pm[peak_row[valid], np.flatnonzero(valid)])
+        assert np.all(np.asarray(partner)[~valid] == 0)

@@ -184,31 +184,53 @@ def dense_proposals(p, row_covis_cells, col_mask, k: int, threshold: float, *, t
     partner[j] iff p[partner, j] > threshold and j is among the k largest entries of that row.
 
     A column of p sums to one, so with threshold >= 0.5 (official: 0.5) at most one row of it
-    exceeds the threshold, and the partner is read off the rows' top-k lists (a scatter; invalid
-    columns get partner 0) instead of an argmax pass over [Lr, Lc]. Below 0.5 several rows may
-    qualify: the partner is then the column's argmax (one slot per query cell; the official code
-    would propose every qualifying pair).
+    exceeds the threshold: its maximum. The entries of row i above the threshold are then exactly
+    the columns whose maximum lies in row i and exceeds it, and all entries ranking before one of
+    them do too; so column j is among the k largest entries of its partner's row iff fewer than k
+    such columns of that row rank before it (larger value, or equal and lower index: `lax.top_k`'s
+    order). That needs one pass over [Lr, Lc] (the index of the entry above the threshold, a max
+    reduction) and a sort of the Lc candidates (`_rank_within_rows`) instead of the rows' top-k
+    lists (and, transposed, the transpose they needed): on XLA:CPU at L = 4800 / 10816 1.7x / 1.2x
+    faster for P1, 3.2x / 2.7x for P0 (docs/NOTES.md, session 27). Invalid columns get partner 0.
+    Below 0.5 several rows may qualify: the partner is then the column's argmax and membership in
+    the row's top-k is read off the top-k lists (one slot per query cell; the official code would
+    propose every qualifying pair).
     """
     sg = jax.lax.stop_gradient
     lc = col_mask.shape[0]
     red = 1 if transposed else 0  # the axis over the row cells (the partners)
     pm = p * jnp.expand_dims(col_mask, red).astype(p.dtype)
-    vals, inds = jax.lax.top_k(sg(pm).T if transposed else sg(pm), k)  # [Lr, k]
 
     def at(rows):
         return jnp.take_along_axis(pm, jnp.expand_dims(rows, red), axis=red).squeeze(red)
 
-    keep = (vals > threshold) & row_covis_cells[:, None]
     if threshold >= 0.5:
-        rows = jax.lax.broadcasted_iota(jnp.int32, keep.shape, 0)
-        found = jnp.full((lc,), -1, jnp.int32).at[inds.reshape(-1)].max(jnp.where(keep, rows, -1).reshape(-1))
-        partner = jnp.maximum(found, 0)
-        score = at(partner)
-        return partner, score, (found >= 0) & (score > threshold)
+        rows = jax.lax.broadcasted_iota(jnp.int32, pm.shape, red)
+        found = jnp.max(jnp.where(sg(pm) > threshold, rows, -1), axis=red)  # the row above it, or -1
+        best = jnp.maximum(found, 0)
+        cand = (found >= 0) & row_covis_cells[best]
+        valid = cand & (_rank_within_rows(best, sg(at(best)), cand) < k)
+        partner = jnp.where(valid, best, 0)
+        return partner, at(partner), valid
+    vals, inds = jax.lax.top_k(sg(pm).T if transposed else sg(pm), k)  # [Lr, k]
+    keep = (vals > threshold) & row_covis_cells[:, None]
     in_topk = jnp.zeros((lc,), jnp.int32).at[inds.reshape(-1)].max(keep.reshape(-1).astype(jnp.int32))
     partner = first_argmax(sg(pm), axis=red)
     score = at(partner)
     return partner, score, (in_topk > 0) & (score > threshold)
+
+
+def _rank_within_rows(row, value, cand):
+    """rank[j] = #{candidates j' with row[j'] == row[j] and (value[j'] > value[j] or (equal and
+    j' < j))} for candidates j (anything for the others): a lexicographic sort of the candidates
+    by (row, -value, index) and each one's position after the first of its row."""
+    n = row.shape[0]
+    idx = jnp.arange(n, dtype=jnp.int32)
+    key = jnp.where(cand, row.astype(jnp.int32), jnp.iinfo(jnp.int32).max)  # others sort last
+    key_s, _, idx_s = jax.lax.sort((key, -value, idx), num_keys=3)
+    first = jnp.concatenate([jnp.ones((1,), bool), key_s[1:] != key_s[:-1]])
+    start = jax.lax.cummax(jnp.where(first, idx, 0))
+    return jnp.zeros((n,), jnp.int32).at[idx_s].set(idx - start)
 
 
 def _pad(x, n, value=0):
