@@ -1,0 +1,76 @@
+"""Session 27 measurement: the coarse stage alone (`profile_inference`'s stage function: adaptive
+assignment + slot selection, fed with the real interaction outputs; fixture weights = the official
+outdoor config) with 2e5674e's top-k proposals against the rank-among-candidates form, compiled in
+one process and timed alternately (less noisy than the whole forward on this VM). From the
+repository root:
+
+    python docs/benchmarks/session27/ab_coarse_stage.py 480x640 15
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[2]
+sys.path[:0] = [str(REPO / "benchmarks"), str(HERE), str(REPO)]
+
+import inference as inf  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import profile_inference as pi  # noqa: E402
+from ab_proposals import old_dense_proposals  # noqa: E402
+from flax import nnx  # noqa: E402
+
+from adamatcher_jax import xla_options  # noqa: E402
+from adamatcher_jax.convert import load_official  # noqa: E402
+from adamatcher_jax.matching import assignment  # noqa: E402
+
+
+def main() -> None:
+    case, reps = sys.argv[1], int(sys.argv[2])
+    model = load_official(inf.SHARED / "reference" / "weights.npz")
+    fns = pi._stage_functions(model)
+    _, state = nnx.split(model)
+    im0, im1, kw = inf._inputs(case)
+    im0, im1 = jnp.asarray(im0, jnp.float32), jnp.asarray(im1, jnp.float32)
+    m0 = jnp.asarray(kw["mask0"], bool) if kw.get("mask0") is not None else jnp.ones(im0.shape[:2], bool)
+    m1 = jnp.asarray(kw["mask1"], bool) if kw.get("mask1") is not None else jnp.ones(im1.shape[:2], bool)
+    feats = xla_options.jit(fns["backbone"])(state, im0, im1)
+    inter = xla_options.jit(fns["interaction"])(state, feats, m0, m1)
+    variants = {"old": old_dense_proposals(), "new": assignment.dense_proposals}
+    comp = {}
+    for name, fn in variants.items():
+        assignment.dense_proposals = fn
+        jax.clear_caches()  # else jit reuses the first trace
+        comp[name] = xla_options.jit(fns["coarse"]).lower(state, inter, m0, m1).compile()
+    assignment.dense_proposals = variants["new"]
+    outs = {n: c(state, inter, m0, m1) for n, c in comp.items()}
+    same = all(
+        np.array_equal(np.asarray(a), np.asarray(b))
+        for a, b in zip(jax.tree.leaves(outs["old"]), jax.tree.leaves(outs["new"]), strict=True)
+    )
+    t = {n: [] for n in comp}
+    for r in range(reps):
+        for n in list(comp) if r % 2 == 0 else list(comp)[::-1]:
+            t0 = time.perf_counter()
+            jax.block_until_ready(comp[n](state, inter, m0, m1))
+            t[n].append((time.perf_counter() - t0) * 1e3)
+    res = {n: {"median_ms": float(np.median(v)), "min_ms": float(np.min(v)), "all_ms": v} for n, v in t.items()}
+    res.update(case=case, direction=int(outs["new"][0].direction), proposals=int(outs["new"][2]), bitwise_same=same)
+    print(
+        f"{case} (direction {res['direction']}): old {res['old']['median_ms']:.1f} ms | new {res['new']['median_ms']:.1f} ms | "
+        f"min {res['old']['min_ms']:.1f} / {res['new']['min_ms']:.1f} | bitwise same {same}",
+        flush=True,
+    )
+    with open(os.environ.get("OUT", f"ab_coarse_stage_{case}.json"), "w") as f:
+        json.dump(res, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
