@@ -160,20 +160,25 @@ def test_dense_proposals_follow_the_official_rule(threshold):
         np.testing.assert_array_equal(np.asarray(score)[valid], pm[partner_want[valid], np.flatnonzero(valid)])
 
 
-@pytest.mark.parametrize("threshold", [0.5, 0.7])
+@pytest.mark.parametrize("threshold", [0.5, 0.7, 0.3, 0.2])
 def test_dense_proposals_row_limit_with_many_candidates_and_ties(threshold):
     """Rows with far more than k columns above the threshold, many of them tied: the rank among a
-    row's candidates (>= 0.5) selects exactly the official top-k (lower column index first among
-    equal values, as `lax.top_k`), in both layouts, with column masks and non-co-visible rows."""
+    row's candidates selects exactly the official top-k (lower column index first among equal
+    values, as `lax.top_k`), in both layouts, with column masks and non-co-visible rows; below 0.5
+    the candidates include entries that are not their column's maximum."""
     rng = np.random.default_rng(7)
     lr, lc, k = 6, 150, 5
     peak_row = rng.integers(0, lr, lc)
+    low = threshold < 0.5  # then also entries that are not their column's maximum pass
     peak = rng.choice(np.float32([0.6, 0.75, 0.75, 0.9]), lc)  # ties within rows
     p = np.zeros((lr, lc), np.float32)
     for j in range(lc):
         rest = rng.dirichlet(np.ones(lr - 1)).astype(np.float32) * (1 - peak[j])
         p[np.arange(lr) != peak_row[j], j] = rest
         p[peak_row[j], j] = peak[j]
+    if low:  # several entries above the threshold per column, tied values, columns summing to <= 1
+        lc, rng = 32, np.random.default_rng(14)  # a draw where keeping 1 or 2 entries per column would differ
+        p = (np.floor(rng.dirichlet(np.full(lr, 0.6), size=lc).T / 0.05) * 0.05).astype(np.float32)
     cov = np.array([True, True, False, True, True, True])
     cm = rng.uniform(size=lc) > 0.15
     pm = p * cm[None, :]
@@ -181,12 +186,19 @@ def test_dense_proposals_row_limit_with_many_candidates_and_ties(threshold):
     want = np.zeros(lc, bool)
     for i in np.flatnonzero(cov):
         want[top[i][pm[i, top[i]] > threshold]] = True
-    assert np.bincount(peak_row[(peak > threshold) & cm], minlength=lr).min() > k  # the limit binds in every row
+    want &= pm.max(0) > threshold  # the partner (column argmax) must pass too
+    if threshold < 0.5:
+        assert ((pm > threshold).sum(0) > 1).any()  # columns with several entries above it
+    assert ((pm > threshold).sum(1) > k).any() if low else ((pm > threshold).sum(1) > k).all()  # the limit binds
     for transposed in (False, True):
         arg = jnp.asarray(p.T if transposed else p)
         partner, score, valid = assign.dense_proposals(arg, jnp.asarray(cov), jnp.asarray(cm), k, threshold, transposed=transposed)
         valid = np.asarray(valid)
         np.testing.assert_array_equal(valid, want)
-        np.testing.assert_array_equal(np.asarray(partner)[valid], peak_row[valid])
-        np.testing.assert_array_equal(np.asarray(score)[valid], pm[peak_row[valid], np.flatnonzero(valid)])
-        assert np.all(np.asarray(partner)[~valid] == 0)
+        best = np.argmax(pm, axis=0)
+        np.testing.assert_array_equal(np.asarray(partner)[valid], best[valid])
+        np.testing.assert_array_equal(np.asarray(score)[valid], pm[best[valid], np.flatnonzero(valid)])
+        if threshold >= 0.5:
+            assert np.all(np.asarray(partner)[~valid] == 0)
+        else:  # the column's argmax for every column
+            np.testing.assert_array_equal(np.asarray(partner), np.argmax(pm, axis=0))

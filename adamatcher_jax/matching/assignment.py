@@ -16,6 +16,7 @@ proposals over predicted + ground-truth patches, then a fixed number of sampled 
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -165,13 +166,18 @@ def direction_and_scale(s0, s1, max_scale: float):
 def first_argmax(x, axis: int):
     """`jnp.argmax(x, axis)` (lowest index among equal maxima) in the form XLA CPU runs fast on
     [L, L] matrices: its variadic (value, index) reduction is 3-4x slower than a max reduction
-    followed by a min over the indices of the maxima (axis 0), or than top-1 (axis -1: top_k keeps
-    the lower index first among equal values). Not for NaN inputs."""
+    followed by a min over the indices of the maxima (axis 0; float32 indices, exact below 2^24,
+    1.2-1.4x faster there than int32 ones), or than top-1 (axis -1: top_k keeps the lower index
+    first among equal values). Not for NaN inputs."""
     if axis in (-1, x.ndim - 1):
         return jax.lax.top_k(x, 1)[1][..., 0].astype(jnp.int32)
+    n = x.shape[axis]
     m = jnp.max(x, axis=axis, keepdims=True)
+    if n < 2**24:
+        idx = jax.lax.broadcasted_iota(jnp.float32, x.shape, axis)
+        return jnp.min(jnp.where(x == m, idx, jnp.float32(n)), axis=axis).astype(jnp.int32)
     idx = jax.lax.broadcasted_iota(jnp.int32, x.shape, axis)
-    return jnp.min(jnp.where(x == m, idx, x.shape[axis]), axis=axis).astype(jnp.int32)
+    return jnp.min(jnp.where(x == m, idx, n), axis=axis).astype(jnp.int32)
 
 
 def dense_proposals(p, row_covis_cells, col_mask, k: int, threshold: float, *, transposed: bool = False):
@@ -212,12 +218,28 @@ def dense_proposals(p, row_covis_cells, col_mask, k: int, threshold: float, *, t
         valid = cand & (_rank_within_rows(best, sg(at(best)), cand) < k)
         partner = jnp.where(valid, best, 0)
         return partner, at(partner), valid
+    n_above = math.floor(1.0 / threshold) if threshold > 0 else lc  # entries above it per column, + 1
+    if transposed and n_above <= MAX_CANDIDATES:
+        # Transposed layout: the n_above largest entries of each query cell come from a top-k along
+        # the last axis (no transpose of [L, L]); every entry above the threshold is among them,
+        # and so is everything ranking before one of them in its row.
+        # the barrier keeps XLA:CPU from rewriting this top-k into a full sort of every row when
+        # its outputs feed the sort below (7.5 s instead of 0.1 s at L = 6400)
+        vals, rows = jax.lax.optimization_barrier(jax.lax.top_k(sg(pm), min(n_above, pm.shape[1])))  # [Lc, n]
+        cand = vals > threshold
+        rank = _rank_within_rows(rows.reshape(-1), vals.reshape(-1), cand.reshape(-1)).reshape(cand.shape)
+        in_topk = jnp.any(cand & row_covis_cells[rows] & (rank < k), axis=1)
+        partner = rows[:, 0].astype(jnp.int32)  # top_k: the lowest index among equal maxima
+        return partner, at(partner), in_topk & (vals[:, 0] > threshold)
     vals, inds = jax.lax.top_k(sg(pm).T if transposed else sg(pm), k)  # [Lr, k]
     keep = (vals > threshold) & row_covis_cells[:, None]
     in_topk = jnp.zeros((lc,), jnp.int32).at[inds.reshape(-1)].max(keep.reshape(-1).astype(jnp.int32))
     partner = first_argmax(sg(pm), axis=red)
     score = at(partner)
     return partner, score, (in_topk > 0) & (score > threshold)
+
+
+MAX_CANDIDATES = 16  # below 1/16 the transposed proposals use the rows' top-k lists
 
 
 def _rank_within_rows(row, value, cand):

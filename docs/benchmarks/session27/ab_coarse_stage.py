@@ -5,6 +5,10 @@ one process and timed alternately (less noisy than the whole forward on this VM)
 repository root:
 
     python docs/benchmarks/session27/ab_coarse_stage.py 480x640 15
+    WEIGHTS=adamatcher_jax/assets/default_model.npz python docs/benchmarks/session27/ab_coarse_stage.py 640pad 15
+
+(WEIGHTS: another model, e.g. the bundled one with its proposal threshold 0.2; SWAP_IMAGES=1:
+the pair in the other order, which flips the direction the stage picks.)
 """
 
 from __future__ import annotations
@@ -34,10 +38,13 @@ from adamatcher_jax.matching import assignment  # noqa: E402
 
 def main() -> None:
     case, reps = sys.argv[1], int(sys.argv[2])
-    model = load_official(inf.SHARED / "reference" / "weights.npz")
+    model = load_official(os.environ.get("WEIGHTS") or inf.SHARED / "reference" / "weights.npz")
     fns = pi._stage_functions(model)
     _, state = nnx.split(model)
     im0, im1, kw = inf._inputs(case)
+    if os.environ.get("SWAP_IMAGES"):
+        im0, im1 = im1, im0
+        kw = {"mask0": kw.get("mask1"), "mask1": kw.get("mask0")} if kw else kw
     im0, im1 = jnp.asarray(im0, jnp.float32), jnp.asarray(im1, jnp.float32)
     m0 = jnp.asarray(kw["mask0"], bool) if kw.get("mask0") is not None else jnp.ones(im0.shape[:2], bool)
     m1 = jnp.asarray(kw["mask1"], bool) if kw.get("mask1") is not None else jnp.ones(im1.shape[:2], bool)
@@ -62,7 +69,14 @@ def main() -> None:
             jax.block_until_ready(comp[n](state, inter, m0, m1))
             t[n].append((time.perf_counter() - t0) * 1e3)
     res = {n: {"median_ms": float(np.median(v)), "min_ms": float(np.min(v)), "all_ms": v} for n, v in t.items()}
-    res.update(case=case, direction=int(outs["new"][0].direction), proposals=int(outs["new"][2]), bitwise_same=same)
+    res.update(
+        weights=os.environ.get("WEIGHTS", "fixture"),
+        threshold=model.cfg.inference_conf_threshold,
+        case=case,
+        direction=int(outs["new"][0].direction),
+        proposals=int(outs["new"][2]),
+        bitwise_same=same,
+    )
     print(
         f"{case} (direction {res['direction']}): old {res['old']['median_ms']:.1f} ms | new {res['new']['median_ms']:.1f} ms | "
         f"min {res['old']['min_ms']:.1f} / {res['new']['min_ms']:.1f} | bitwise same {same}",
