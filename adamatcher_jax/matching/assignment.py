@@ -222,13 +222,13 @@ def dense_proposals(p, row_covis_cells, col_mask, k: int, threshold: float, *, t
         valid = cand & (_rank_within_rows(best, sg(at(best)), cand) < k)
         partner = jnp.where(valid, best, 0)
         return partner, at(partner), valid
-    n_above = math.floor(1.0 / threshold) if threshold > 0 else lc  # entries above it per column, + 1
+    n_above = math.floor(1.0 / threshold) if threshold > 0 else lc  # >= the entries above it per column (< 1/t)
     if transposed and n_above <= MAX_CANDIDATES:
         # Transposed layout: the n_above largest entries of each query cell come from a top-k along
         # the last axis (no transpose of [L, L]); every entry above the threshold is among them,
-        # and so is everything ranking before one of them in its row.
-        # the barrier keeps XLA:CPU from rewriting this top-k into a full sort of every row when
-        # its outputs feed the sort below (7.5 s instead of 0.1 s at L = 6400)
+        # and so is everything ranking before one of them in its row. The barrier keeps XLA:CPU
+        # from rewriting this top-k into a full sort of every row when its outputs feed the sort
+        # below (7.5 s instead of 0.1 s at L = 6400).
         vals, rows = jax.lax.optimization_barrier(jax.lax.top_k(sg(pm), min(n_above, pm.shape[1])))  # [Lc, n]
         cand = vals > threshold
         rank = _rank_within_rows(rows.reshape(-1), vals.reshape(-1), cand.reshape(-1)).reshape(cand.shape)
