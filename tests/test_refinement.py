@@ -4,8 +4,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 
 from adamatcher_jax.matching import refinement as R
+from adamatcher_jax.nn.fine import FineModule, FinePair
 from adamatcher_jax.nn.layers import group_norm
 
 
@@ -233,10 +235,6 @@ def test_inference_loop_is_independent_of_the_chunk_size(scale):
     """The inference loop refines chunk by chunk and stops after the last chunk holding valid
     slots: every chunk size gives the same offsets on the valid slots (the default changed
     512 -> 128 on this), and chunks past the valid ones stay unrefined (zeros)."""
-    from flax import nnx
-
-    from adamatcher_jax.nn.fine import FineModule, FinePair
-
     d, dc, k, n_valid = 16, 32, 64, 37
     fine = FineModule(dc, d, 4, 4, rngs=nnx.Rngs(0))
     keys = jax.random.split(jax.random.PRNGKey(1), 6)

@@ -219,7 +219,7 @@ def dense_proposals(p, row_covis_cells, col_mask, k: int, threshold: float, *, t
         found = jnp.max(jnp.where(sg(pm) > threshold, rows, -1), axis=red)  # the row above it, or -1
         best = jnp.maximum(found, 0)
         cand = (found >= 0) & row_covis_cells[best]
-        valid = cand & (_rank_within_rows(best, sg(at(best)), cand) < k)
+        valid = cand & (_rank_within_rows(best, at(best), cand) < k)
         partner = jnp.where(valid, best, 0)
         return partner, at(partner), valid
     n_above = math.floor(1.0 / threshold) if threshold > 0 else lc  # >= the entries above it per column (< 1/t)

@@ -10,10 +10,10 @@ Prints ms per pair per chunk size and the largest keypoint difference to the fir
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[3]
@@ -22,6 +22,7 @@ sys.path[:0] = [str(REPO / "benchmarks"), str(REPO)]
 import inference as inf  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
+from _timing import alternate  # noqa: E402
 from train_throughput import matmul_rate  # noqa: E402
 
 from adamatcher_jax import xla_options  # noqa: E402
@@ -40,12 +41,7 @@ def main() -> None:
         jax.clear_caches()  # else jit reuses the first trace
         comp[c] = xla_options.jit(apply).lower(variables[c], im0, im1, **kw).compile()
     outs = {c: jax.block_until_ready(comp[c](variables[c], im0, im1, **kw)) for c in chunks}
-    t = {c: [] for c in chunks}
-    for r in range(reps):
-        for c in chunks if r % 2 == 0 else chunks[::-1]:
-            t0 = time.perf_counter()
-            jax.block_until_ready(comp[c](variables[c], im0, im1, **kw))
-            t[c].append((time.perf_counter() - t0) * 1e3)
+    t = alternate({c: functools.partial(comp[c], variables[c], im0, im1, **kw) for c in chunks}, reps)
     ref, res = outs[chunks[0]], {}
     for c in chunks:
         o, v = outs[c], np.asarray(outs[c].valid)

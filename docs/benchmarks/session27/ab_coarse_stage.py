@@ -13,10 +13,10 @@ the pair in the other order, which flips the direction the stage picks.)
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -28,6 +28,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import profile_inference as pi  # noqa: E402
+from _timing import alternate  # noqa: E402
 from ab_proposals import old_dense_proposals  # noqa: E402
 from flax import nnx  # noqa: E402
 
@@ -62,12 +63,7 @@ def main() -> None:
         np.array_equal(np.asarray(a), np.asarray(b))
         for a, b in zip(jax.tree.leaves(outs["old"]), jax.tree.leaves(outs["new"]), strict=True)
     )
-    t = {n: [] for n in comp}
-    for r in range(reps):
-        for n in list(comp) if r % 2 == 0 else list(comp)[::-1]:
-            t0 = time.perf_counter()
-            jax.block_until_ready(comp[n](state, inter, m0, m1))
-            t[n].append((time.perf_counter() - t0) * 1e3)
+    t = alternate({n: functools.partial(c, state, inter, m0, m1) for n, c in comp.items()}, reps)
     res = {n: {"median_ms": float(np.median(v)), "min_ms": float(np.min(v)), "all_ms": v} for n, v in t.items()}
     res.update(
         weights=os.environ.get("WEIGHTS", "fixture"),

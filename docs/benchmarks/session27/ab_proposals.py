@@ -12,13 +12,13 @@ program in both slots: 1.007 at 480x640), so both orders are run.
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import json
 import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[3]
@@ -27,6 +27,7 @@ sys.path[:0] = [str(REPO / "benchmarks"), str(REPO)]
 import inference as inf  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
+from _timing import alternate  # noqa: E402
 from train_throughput import matmul_rate  # noqa: E402
 
 from adamatcher_jax import xla_options  # noqa: E402
@@ -66,12 +67,7 @@ def main() -> None:
             comp[name] = xla_options.jit(apply).lower(variables, im0, im1, **kw).compile()
         assignment.dense_proposals = variants["new"]
         outs = {n: jax.block_until_ready(c(variables, im0, im1, **kw)) for n, c in comp.items()}
-        t = {n: [] for n in comp}
-        for r in range(reps):
-            for n in list(comp) if r % 2 == 0 else list(comp)[::-1]:
-                t0 = time.perf_counter()
-                jax.block_until_ready(comp[n](variables, im0, im1, **kw))
-                t[n].append((time.perf_counter() - t0) * 1e3)
+        t = alternate({n: functools.partial(c, variables, im0, im1, **kw) for n, c in comp.items()}, reps)
         same = all(np.array_equal(np.asarray(getattr(outs["old"], f)), np.asarray(getattr(outs["new"], f))) for f in outs["old"]._fields)
         r = {n: {"median_ms": float(np.median(t[n])), "all_ms": t[n]} for n in comp}
         r.update(matmul_gflops=matmul_rate(), bitwise_same_outputs=same, matches=int(np.asarray(outs["new"].valid).sum()))
