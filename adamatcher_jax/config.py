@@ -26,6 +26,23 @@ class AdaMatcherConfig:
     nhead: int = 8  # heads of every attention layer (coarse and fine)
     num_decoder_layers: int = 2  # co-visible query decoder depth
     pe_max_shape: tuple[int, int] = (512, 512)  # positional-encoding table at 1/8 (images <= 4096 px)
+    # attention of the interaction module's self / cross layers between the two token grids:
+    # "linear" (official), "full" (softmax, jax.nn.dot_product_attention), "quadtree" (QuadTree-B,
+    # Tang et al. 2022) or "aspan" (ASpanFormer's global-local span, Chen et al. 2022); see
+    # docs/ATTENTION.md. Only "linear" has official weights.
+    attention: str = "linear"
+    # "cfi": the co-visible feature interaction (AdaMatcher); "loftr": LoFTR's four (self, cross)
+    # layer pairs without the co-visibility decoder, every valid cell counting as co-visible (the
+    # ablation's baseline row; no co-visibility loss terms)
+    interaction: str = "cfi"
+    quadtree_topk: tuple[int, ...] = (16, 8)  # keys kept per pyramid level, coarsest first (levels = len + 1)
+    aspan_pool: int = 4  # global attention at 1/pool of the 1/8 grid
+    aspan_samples: int = 8  # local window: samples x samples bilinear samples
+    aspan_radius: float = 5.0  # sigma = radius * exp(log_var / 2) cells (ASpanFormer's radius_scale)
+    aspan_group: int = 2  # group x group queries share one window
+    # weight of the flow loss (per cross layer, summed): the released ASpanFormer code applies its
+    # FLOW_WEIGHT 0.1 twice (in the worker and on the sum), 0.01 in effect
+    aspan_flow_weight: float = 0.01
     # --- coarse adaptive assignment (spec section 8) ---
     temperature: float = 0.1  # similarity temperature: sim = <f0, f1> / d_model / temperature
     cas_threshold: float = 0.2  # a 1/8 cell is co-visible if cas > this
@@ -80,9 +97,28 @@ class AdaMatcherConfig:
             raise ValueError(f"assignment must be 'adaptive' or 'one_to_one', got {self.assignment!r}")
         if self.compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+        if self.attention not in ("linear", "full", "quadtree", "aspan"):
+            raise ValueError(f"attention must be 'linear', 'full', 'quadtree' or 'aspan', got {self.attention!r}")
+        if self.interaction not in ("cfi", "loftr"):
+            raise ValueError(f"interaction must be 'cfi' or 'loftr', got {self.interaction!r}")
+        topk = tuple(self.quadtree_topk)
+        if not topk or any(not isinstance(k, int) or k < 1 for k in topk):
+            raise ValueError(f"quadtree_topk must be whole numbers >= 1 (coarsest level first), got {self.quadtree_topk!r}")
+        if self.aspan_pool not in (1, 2, 4) or self.aspan_group not in (1, 2, 4):
+            raise ValueError(f"aspan_pool and aspan_group must be 1, 2 or 4 (they divide every 1/8 grid), got {self.aspan_pool}, {self.aspan_group}")
+        if self.aspan_samples < 1:
+            raise ValueError(f"aspan_samples must be >= 1, got {self.aspan_samples}")
         for name in ("max_matches", "fine_chunk"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a whole number >= 1, got {getattr(self, name)!r}")
+
+    @property
+    def attention_options(self):
+        from .nn.attention import AttentionOptions
+
+        return AttentionOptions(
+            self.attention, tuple(self.quadtree_topk), self.aspan_pool, self.aspan_samples, float(self.aspan_radius), self.aspan_group
+        )
 
     @property
     def cas_hidden(self) -> int:

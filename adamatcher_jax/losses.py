@@ -246,6 +246,11 @@ class LossInputs(NamedTuple):
     rows: FineRows
     has_patches: jax.Array
     sim: jax.Array | None = None
+    # the interaction's extras (`LossOptions`): aspan's raw flow-head outputs [n, L0, 4] / [n, L1, 4]
+    flows0: jax.Array | None = None
+    flows1: jax.Array | None = None
+    covisibility: bool = True  # False (LoFTR interaction): no co-visibility prediction, no L_cas
+    flow_weight: float = 0.01
 
 
 def adamatcher_loss(pred: LossInputs, gt: GroundTruth, mask0_d8=None, mask1_d8=None, scale0=None, scale1=None):
@@ -278,13 +283,20 @@ def _pair_loss(pred: LossInputs, gt: GroundTruth, masks, scales, matching, *, ga
     m1 = jnp.ones((h1, w1), bool) if masks[1] is None else jnp.asarray(masks[1], bool)
     sc0 = jnp.ones((2,), jnp.float32) if scales[0] is None else jnp.asarray(scales[0], jnp.float32)
     sc1 = jnp.ones((2,), jnp.float32) if scales[1] is None else jnp.asarray(scales[1], jnp.float32)
-    l_cas0 = covisibility_loss(cas0, gt.covis0, m0)
-    l_cas1 = covisibility_loss(cas1, gt.covis1, m1)
+    if pred.covisibility:
+        l_cas0 = covisibility_loss(cas0, gt.covis0, m0)
+        l_cas1 = covisibility_loss(cas1, gt.covis1, m1)
+    else:
+        l_cas0 = l_cas1 = jnp.float32(0.0)
     l_cas = l_cas0 + l_cas1
     l_m, m_dir, extra = matching(p0, p1, m0, m1)
     l_ref, n_keep, n_corr = refinement_loss(rows, gt, w0, w1, sc0, sc1)
     d1 = rows.direction == 1
     total = CAS_WEIGHT * l_cas + MATCH_WEIGHT * l_m + FINE_WEIGHT * l_ref
+    if pred.flows0 is not None:
+        l_flow = flow_terms(pred.flows0, pred.flows1, gt, (h0, w0), (h1, w1))
+        total = total + pred.flow_weight * l_flow
+        extra = {**extra, "flow": l_flow}
     if gate_on_patches:
         total = jnp.where(jnp.asarray(has_patches, bool), total, l_cas)
     terms = {
@@ -303,6 +315,19 @@ def _pair_loss(pred: LossInputs, gt: GroundTruth, masks, scales, matching, *, ga
         "total": total,
     }
     return total, terms
+
+
+def flow_terms(flows0, flows1, gt: GroundTruth, hw0, hw1):
+    """ASpanFormer's flow loss summed over the cross layers, each the mean of its two directions
+    (`nn.aspan.flow_loss` on the coarse ground truth: image-0 cells -> image-1 cells and back)."""
+    from .nn.aspan import decode_flow, flow_loss
+
+    total = 0.0
+    for r0, r1 in zip(flows0, flows1, strict=True):
+        f0, v0 = decode_flow(r0, hw1)
+        f1, v1 = decode_flow(r1, hw0)
+        total = total + 0.5 * (flow_loss(f0, v0, gt.coarse.valid0, gt.coarse.target0, hw1[1]) + flow_loss(f1, v1, gt.coarse.valid1, gt.coarse.target1, hw0[1]))
+    return total
 
 
 # --- the one-to-one ablation (LoFTR's coarse objective; paper Tab. 2 baseline) ---

@@ -1,9 +1,15 @@
-"""Linear attention and the encoder / decoder layers of AdaMatcher (spec section 6).
+"""Attention functions and the encoder / decoder layers of AdaMatcher (spec section 6).
 
-All functions accept any number of leading batch axes: tokens are [..., L, C].
+The official model uses linear attention everywhere; `full_attention`, QuadTree attention
+(`quadtree.quadtree_attention`) and ASpanFormer's global-local attention
+(`aspan.aspan_attention`) are the swappable alternatives of the interaction module's layers
+(`AdaMatcherConfig.attention`). All functions accept any number of leading batch axes: tokens are
+[..., L, C] (grid variants: one grid per call, leading axes vmapped).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -11,7 +17,37 @@ import numpy as np
 from flax import nnx
 from jax import lax
 
+from . import aspan, quadtree
 from .layers import layer_norm, linear
+
+ATTENTIONS = ("linear", "full", "quadtree", "aspan")
+
+
+class AttentionOptions(NamedTuple):
+    """Which attention a layer runs and its settings (`AdaMatcherConfig.attention_options`)."""
+
+    kind: str = "linear"
+    quadtree_topk: tuple[int, ...] = (16, 8)
+    aspan_pool: int = 4
+    aspan_samples: int = 8
+    aspan_radius: float = 5.0
+    aspan_group: int = 2
+
+
+def full_attention(q, k, v, q_mask=None, kv_mask=None):
+    """Softmax (scaled dot-product) attention through `jax.nn.dot_product_attention` (XLA here, the
+    fused cuDNN kernel where JAX picks it). q [..., L, H, D]; k, v [..., S, H, D]; masks [..., L] /
+    [..., S] bool. A masked key gets no weight; a masked query gets 0."""
+    lead = q.shape[:-3]
+    b = int(np.prod(lead)) if lead else 1
+    qb, kb, vb = (x.reshape(b, *x.shape[-3:]) for x in (q, k, v))
+    mask = None
+    if kv_mask is not None:
+        mask = jnp.asarray(kv_mask, bool).reshape(b, 1, 1, -1)
+    out = jax.nn.dot_product_attention(qb, kb, vb, mask=mask).reshape(q.shape)
+    if q_mask is not None:
+        out = out * q_mask[..., :, None, None].astype(out.dtype)
+    return out
 
 
 def linear_attention(q, k, v, q_mask=None, kv_mask=None, eps: float = 1e-6, *, short: bool = False):
@@ -83,10 +119,21 @@ def _merge_heads(x):
 
 
 class EncoderLayer(nnx.Module):
-    """Pre-norm linear-attention layer with separate query/source norms and a 2x GELU FFN."""
+    """Pre-norm attention layer with separate query/source norms and a 2x GELU FFN.
 
-    def __init__(self, d: int, nhead: int, *, rngs: nnx.Rngs):
+    attention: `AttentionOptions` (default: the official linear attention). The grid variants need
+    the two token grids at call time (`grids=((hq, wq), (hk, wk))`). quadtree adds the level
+    weights; aspan adds the projection of the local message and, for a cross layer (`cross`), the
+    flow head (d -> d/2 -> 4, ReLU) whose prediction centres the local windows; a self layer's
+    window is centred on the query itself with log-variance 0.
+    """
+
+    def __init__(self, d: int, nhead: int, *, rngs: nnx.Rngs, attention: AttentionOptions | None = None, cross: bool = False):
         self.nhead = nhead
+        self.opts = attention or AttentionOptions()
+        if self.opts.kind not in ATTENTIONS:
+            raise ValueError(f"attention must be one of {', '.join(ATTENTIONS)}, got {self.opts.kind!r}")
+        self.cross = cross
         self.q_proj = linear(d, d, rngs=rngs)
         self.k_proj = linear(d, d, rngs=rngs)
         self.v_proj = linear(d, d, rngs=rngs)
@@ -96,41 +143,68 @@ class EncoderLayer(nnx.Module):
         self.pre_norm_q = layer_norm(d, rngs=rngs)
         self.pre_norm_kv = layer_norm(d, rngs=rngs)
         self.norm2 = layer_norm(d, rngs=rngs)
+        if self.opts.kind == "quadtree":
+            self.level_weights = nnx.Param(jnp.zeros((len(self.opts.quadtree_topk) + 1,), jnp.float32))
+        if self.opts.kind == "aspan":
+            self.local_merge = linear(d, d, rngs=rngs)
+            if cross:
+                self.flow_head_0 = linear(d, d // 2, rngs=rngs)
+                self.flow_head_2 = linear(d // 2, 4, rngs=rngs)
 
-    def __call__(self, x, source, x_mask=None, source_mask=None, *, short: bool = False):
+    def __call__(self, x, source, x_mask=None, source_mask=None, *, short: bool = False, grids=None):
+        return self.step(x, source, x_mask, source_mask, short=short, grids=grids)[0]
+
+    def step(self, x, source, x_mask=None, source_mask=None, *, short: bool = False, grids=None):
+        """(updated x, raw flow-head output [L, 4] of an aspan cross layer, else None)."""
         q = self.pre_norm_q(x)
         kv = self.pre_norm_kv(source)
-        msg = linear_attention(
-            _heads(self.q_proj(q), self.nhead),
-            _heads(self.k_proj(kv), self.nhead),
-            _heads(self.v_proj(kv), self.nhead),
-            x_mask,
-            source_mask,
-            short=short,
-        )
-        x = x + self.merge(_merge_heads(msg))
+        qh, kh, vh = _heads(self.q_proj(q), self.nhead), _heads(self.k_proj(kv), self.nhead), _heads(self.v_proj(kv), self.nhead)
+        kind, raw = self.opts.kind, None
+        if kind in ("quadtree", "aspan") and grids is None:
+            raise ValueError(f"{kind} attention needs the token grids: grids=((hq, wq), (hk, wk))")
+        if kind == "linear":
+            msg = self.merge(_merge_heads(linear_attention(qh, kh, vh, x_mask, source_mask, short=short)))
+        elif kind == "full":
+            msg = self.merge(_merge_heads(full_attention(qh, kh, vh, x_mask, source_mask)))
+        elif kind == "quadtree":
+            o = quadtree.quadtree_attention(
+                qh, kh, vh, *grids, x_mask, source_mask, topk=self.opts.quadtree_topk, level_weights=self.level_weights[...]
+            )
+            msg = self.merge(_merge_heads(o))
+        else:
+            (hq, wq), kv_hw = grids
+            if self.cross:
+                raw = self.flow_head_2(jax.nn.relu(self.flow_head_0(q))).astype(jnp.float32)
+                flow, log_var = aspan.decode_flow(raw, kv_hw)
+            else:
+                yy, xx = jnp.meshgrid(jnp.arange(hq), jnp.arange(wq), indexing="ij")
+                flow = jnp.stack([xx.reshape(-1), yy.reshape(-1)], -1).astype(jnp.float32)
+                log_var = jnp.zeros_like(flow)
+            o = self.opts
+            g, loc = aspan.aspan_attention(
+                qh, kh, vh, (hq, wq), kv_hw, flow, log_var, x_mask, source_mask,
+                pool=o.aspan_pool, samples=o.aspan_samples, radius=o.aspan_radius, group=o.aspan_group,
+            )  # fmt: skip
+            msg = self.merge(_merge_heads(g)) + self.local_merge(_merge_heads(loc))
+        x = x + msg
         h = jax.nn.gelu(self.mlp_0(self.norm2(x)), approximate=False)
-        return x + self.mlp_2(h)
+        return x + self.mlp_2(h), raw
 
 
 class MultiHeadAttention(nnx.Module):
     """Decoder attention: biased projections, linear attention, bias-free merge, no norms."""
 
-    def __init__(self, d: int, nhead: int, *, rngs: nnx.Rngs):
+    def __init__(self, d: int, nhead: int, *, rngs: nnx.Rngs, full: bool = False):
         self.nhead = nhead
+        self.full = full  # softmax attention (the `full` variant) instead of linear
         self.q_proj = linear(d, d, bias=True, rngs=rngs)
         self.k_proj = linear(d, d, bias=True, rngs=rngs)
         self.v_proj = linear(d, d, bias=True, rngs=rngs)
         self.merge = linear(d, d, rngs=rngs)
 
     def __call__(self, q, k, v, kv_mask=None):
-        msg = linear_attention(
-            _heads(self.q_proj(q), self.nhead),
-            _heads(self.k_proj(k), self.nhead),
-            _heads(self.v_proj(v), self.nhead),
-            None,
-            kv_mask,
-        )
+        attend = full_attention if self.full else linear_attention
+        msg = attend(_heads(self.q_proj(q), self.nhead), _heads(self.k_proj(k), self.nhead), _heads(self.v_proj(v), self.nhead), None, kv_mask)
         return self.merge(_merge_heads(msg))
 
 
@@ -146,10 +220,10 @@ class DecoderLayer(nnx.Module):
     """DETR-like pre-norm decoder layer with a ReLU FFN (spec 6.4); dropout 0.1 after both
     attentions in training (the official dropout3 is never applied)."""
 
-    def __init__(self, d: int, nhead: int, *, rngs: nnx.Rngs, dropout_rate: float = 0.1):
+    def __init__(self, d: int, nhead: int, *, rngs: nnx.Rngs, dropout_rate: float = 0.1, full: bool = False):
         self.dropout_rate = dropout_rate
-        self.self_attn = MultiHeadAttention(d, nhead, rngs=rngs)
-        self.multihead_attn = MultiHeadAttention(d, nhead, rngs=rngs)
+        self.self_attn = MultiHeadAttention(d, nhead, rngs=rngs, full=full)
+        self.multihead_attn = MultiHeadAttention(d, nhead, rngs=rngs, full=full)
         self.mlp_0 = linear(d, 2 * d, rngs=rngs)
         self.mlp_2 = linear(2 * d, d, rngs=rngs)
         self.norm1 = layer_norm(d, rngs=rngs)
@@ -167,8 +241,8 @@ class DecoderLayer(nnx.Module):
 
 
 class TransformerDecoder(nnx.Module):
-    def __init__(self, d: int, nhead: int, num_layers: int, *, rngs: nnx.Rngs):
-        self.layers = nnx.List([DecoderLayer(d, nhead, rngs=rngs) for _ in range(num_layers)])
+    def __init__(self, d: int, nhead: int, num_layers: int, *, rngs: nnx.Rngs, full: bool = False):
+        self.layers = nnx.List([DecoderLayer(d, nhead, rngs=rngs, full=full) for _ in range(num_layers)])
 
     def __call__(self, tgt, memory, pos, memory_mask=None, key=None):
         """key: PRNG key for training-mode dropout (None = evaluation)."""

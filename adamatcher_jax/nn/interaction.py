@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from .attention import EncoderLayer, TransformerDecoder
+from .attention import AttentionOptions, EncoderLayer, TransformerDecoder
 from .layers import conv
 
 
@@ -26,6 +26,8 @@ class InteractionOutput(NamedTuple):
     query0, query1 [1, C]: decoded co-visible queries (before stage 2).
     cas_logit0/1 [h, w]: CAS conv-head logits; attn_mask0/1 [h, w]: sigmoid(<hs, x_mid>) (* mask).
     mem0, mem1 [L, C]: tokens after stage 1 (the decoder memory).
+    flows0, flows1 [n, L, 4] (aspan attention only, else None): the raw flow-head outputs of the
+        n cross layers (`aspan.decode_flow`), for the flow loss.
     """
 
     y0: jax.Array
@@ -44,6 +46,8 @@ class InteractionOutput(NamedTuple):
     attn_mask1: jax.Array
     mem0: jax.Array
     mem1: jax.Array
+    flows0: jax.Array | None = None
+    flows1: jax.Array | None = None
 
 
 class CASHead(nnx.Module):
@@ -57,25 +61,50 @@ class CASHead(nnx.Module):
         return self.block_2(jax.nn.relu(self.block_0(x)))[..., 0]
 
 
-class FeatureInteraction(nnx.Module):
-    def __init__(self, d: int, nhead: int, num_decoder_layers: int, *, rngs: nnx.Rngs):
-        self.layers1 = nnx.List([EncoderLayer(d, nhead, rngs=rngs) for _ in range(2)])
-        self.feature_embed = nnx.Param(jax.random.normal(rngs.params(), (1, d), jnp.float32) * 0.01)
-        self.decoder = TransformerDecoder(d, nhead, num_decoder_layers, rngs=rngs)
-        self.layers2 = nnx.List([EncoderLayer(d, nhead, rngs=rngs)])
-        self.layers3 = nnx.List([EncoderLayer(d, nhead, rngs=rngs) for _ in range(2)])
-        self.cas_module = CASHead(d, rngs=rngs)
+def _self_cross(layers, x0, x1, m0, m1, hw0, hw1):
+    """Pairs of (self, cross) layers, both images updated simultaneously by each. Returns (x0, x1,
+    [raw flows of image 0 per cross layer], [... image 1]) (flows only from aspan cross layers)."""
+    f0, f1 = [], []
+    for sa, ca in zip(layers[::2], layers[1::2], strict=True):
+        x0 = sa(x0, x0, m0, m0, grids=(hw0, hw0))
+        x1 = sa(x1, x1, m1, m1, grids=(hw1, hw1))
+        (x0, r0), (x1, r1) = ca.step(x0, x1, m0, m1, grids=(hw0, hw1)), ca.step(x1, x0, m1, m0, grids=(hw1, hw0))
+        if r0 is not None:
+            f0.append(r0)
+            f1.append(r1)
+    return x0, x1, f0, f1
 
-    def _self_cross(self, layers, x0, x1, m0, m1):
-        sa, ca = layers
-        x0, x1 = sa(x0, x0, m0, m0), sa(x1, x1, m1, m1)
-        return ca(x0, x1, m0, m1), ca(x1, x0, m1, m0)  # simultaneous update
+
+def _pairs(d, nhead, n, opts, rngs):
+    return nnx.List([EncoderLayer(d, nhead, rngs=rngs, attention=opts, cross=bool(i % 2)) for i in range(2 * n)])
+
+
+def _stack(flows):
+    return jnp.stack(flows) if flows else None
+
+
+class FeatureInteraction(nnx.Module):
+    """The CFI module. attention: the `AttentionOptions` of the grid layers (stages 1 and 3); the
+    layers that attend to or from the single co-visible query token (the decoder and stage 2) run
+    softmax attention for `full` and the official linear attention otherwise (with one source
+    token every variant gives the same message; a single query has no grid to build a pyramid or
+    a span on)."""
+
+    def __init__(self, d: int, nhead: int, num_decoder_layers: int, *, rngs: nnx.Rngs, attention: AttentionOptions | None = None):
+        opts = attention or AttentionOptions()
+        token = AttentionOptions(kind="full" if opts.kind == "full" else "linear")
+        self.layers1 = _pairs(d, nhead, 1, opts, rngs)
+        self.feature_embed = nnx.Param(jax.random.normal(rngs.params(), (1, d), jnp.float32) * 0.01)
+        self.decoder = TransformerDecoder(d, nhead, num_decoder_layers, rngs=rngs, full=opts.kind == "full")
+        self.layers2 = nnx.List([EncoderLayer(d, nhead, rngs=rngs, attention=token)])
+        self.layers3 = _pairs(d, nhead, 1, opts, rngs)
+        self.cas_module = CASHead(d, rngs=rngs)
 
     def __call__(self, x0, x1, hw0, hw1, m0, m1, key=None) -> InteractionOutput:
         """x0 [L0, C], x1 [L1, C] (features + PE); hw = (h, w) of the 1/8 grids; m = [L] bool masks.
         key: PRNG key of the training-mode dropout in the query decoder (None = evaluation)."""
         k0, k1 = (None, None) if key is None else jax.random.split(key)
-        x0, x1 = self._self_cross(self.layers1, x0, x1, m0, m1)
+        x0, x1, fa0, fa1 = _self_cross(self.layers1, x0, x1, m0, m1, hw0, hw1)
         pos = self.feature_embed[...]
         tgt = jnp.zeros_like(pos)
         q0, _ = self.decoder(tgt, x0, pos, m0, k0)
@@ -85,11 +114,13 @@ class FeatureInteraction(nnx.Module):
         hs1 = enc2(q1, x0, None, m0)
         x1_mid = enc2(x1, q0, m1, None)
         hs0 = enc2(q0, x1, None, m1)
-        y0, y1 = self._self_cross(self.layers3, x0_mid, x1_mid, m0, m1)
+        y0, y1, fb0, fb1 = _self_cross(self.layers3, x0_mid, x1_mid, m0, m1, hw0, hw1)
 
         cas0, logit0, att0 = self._cas(x0_mid, hs0, hw0, m0)
         cas1, logit1, att1 = self._cas(x1_mid, hs1, hw1, m1)
-        return InteractionOutput(y0, y1, cas0, cas1, x0_mid, x1_mid, hs0, hs1, q0, q1, logit0, logit1, att0, att1, x0, x1)
+        return InteractionOutput(
+            y0, y1, cas0, cas1, x0_mid, x1_mid, hs0, hs1, q0, q1, logit0, logit1, att0, att1, x0, x1, _stack(fa0 + fb0), _stack(fa1 + fb1)
+        )
 
     def _cas(self, x_mid, hs, hw, mask):
         h, w = hw
@@ -98,3 +129,21 @@ class FeatureInteraction(nnx.Module):
         attn = jax.nn.sigmoid(jnp.einsum("qc,hwc->qhw", hs, x)[0]) * m
         logit = self.cas_module(x * attn[..., None] + x).astype(jnp.float32)
         return jax.nn.sigmoid(logit) * m.astype(jnp.float32), logit, attn
+
+
+class LoFTRInteraction(nnx.Module):
+    """LoFTR's coarse transformer (`interaction="loftr"`, the ablation's baseline row): `layers`
+    (self, cross) pairs of the configured attention and no co-visibility decoder, so every valid
+    cell counts as co-visible (cas = the cell mask; the loss has no co-visibility terms). The
+    outputs keep `InteractionOutput`'s fields: the stage-2 tokens are the final ones, the query
+    fields are zeros, the CAS logits +30 on valid cells (sigmoid 1)."""
+
+    def __init__(self, d: int, nhead: int, *, rngs: nnx.Rngs, attention: AttentionOptions | None = None, layers: int = 4):
+        self.layers = _pairs(d, nhead, layers, attention or AttentionOptions(), rngs)
+
+    def __call__(self, x0, x1, hw0, hw1, m0, m1, key=None) -> InteractionOutput:
+        del key  # no dropout
+        y0, y1, f0, f1 = _self_cross(self.layers, x0, x1, m0, m1, hw0, hw1)
+        c0, c1 = m0.reshape(hw0).astype(jnp.float32), m1.reshape(hw1).astype(jnp.float32)
+        z = jnp.zeros((1, x0.shape[-1]), x0.dtype)
+        return InteractionOutput(y0, y1, c0, c1, y0, y1, z, z, z, z, 30.0 * c0, 30.0 * c1, c0, c1, y0, y1, _stack(f0), _stack(f1))

@@ -17,7 +17,7 @@ from ..matching.position import sine_position_table
 from ..types import Features, Intermediates, Matches
 from .backbone import ResNetFPN
 from .fine import FineModule, FinePair
-from .interaction import FeatureInteraction
+from .interaction import FeatureInteraction, LoFTRInteraction
 from .layers import compute_dtype
 
 
@@ -49,7 +49,11 @@ class AdaMatcher(nnx.Module):
         self.cfg = cfg
         with compute_dtype(None if cfg.compute_dtype == "float32" else jnp.dtype(cfg.compute_dtype)):
             self.backbone = ResNetFPN(cfg.initial_dim, cfg.block_dims, rngs=rngs)
-            self.feature_interaction = FeatureInteraction(cfg.d_model, cfg.nhead, cfg.num_decoder_layers, rngs=rngs)
+            opts = cfg.attention_options
+            if cfg.interaction == "loftr":
+                self.feature_interaction = LoFTRInteraction(cfg.d_model, cfg.nhead, rngs=rngs, attention=opts)
+            else:
+                self.feature_interaction = FeatureInteraction(cfg.d_model, cfg.nhead, cfg.num_decoder_layers, rngs=rngs, attention=opts)
             self.fine_module = FineModule(cfg.d_model, cfg.d_fine, cfg.nhead, cfg.fine_groups, rngs=rngs)
 
     # ---------------------------------------------------------------- stages

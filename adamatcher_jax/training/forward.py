@@ -85,7 +85,10 @@ def pair_forward(model, f8_0, f2_0, f8_1, f2_1, mask0, mask1, gt: GroundTruth, k
     rows = FineRows(st.direction, r.query, centre, fine.rel, fine.std, r.valid)
     has = jnp.any(st.covis_patches0) & jnp.any(st.covis_patches1)
     overlap = jnp.stack([st.overlap0, st.overlap1])
-    pred = LossInputs(inter.cas0, inter.cas1, st.scores.p0, st.scores.p1, rows, has, sim=st.scores.sim)
+    pred = LossInputs(
+        inter.cas0, inter.cas1, st.scores.p0, st.scores.p1, rows, has, sim=st.scores.sim,
+        flows0=inter.flows0, flows1=inter.flows1, covisibility=cfg.interaction == "cfi", flow_weight=cfg.aspan_flow_weight,
+    )  # fmt: skip
     return PairOutputs(pred, st.direction, st.scale, overlap, r.num_proposals)
 
 
