@@ -135,6 +135,44 @@ def cmd_match(args) -> int:
     return 0
 
 
+REFINE_KEYS = "keypoints0 [N, 2] and keypoints1 [N, 2] (matched pairs), or keypoints0 [N0, 2], keypoints1 [N1, 2] and scores [N0, N1]"
+
+
+def cmd_refine(args) -> int:
+    """Another matcher's matches (MATCHES.npz) refined by AdaMatcher's scale-aligned refinement."""
+    import numpy as np
+
+    from . import io
+    from .refiner import Refiner
+
+    _say(f"adamatcher-jax refine: {args.matches} on {args.image0} + {args.image1} with {_describe_weights(args)}")
+    _check_writable(args.output, "refined matches")
+    path = io.need(Path(args.matches), "matches file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001 -- any unreadable archive reads the same
+        raise ValueError(f"cannot read {path} as an .npz of arrays: {e}") from e
+    missing = [k for k in ("keypoints0", "keypoints1") if k not in data]
+    if missing:
+        raise KeyError(f"{path} lacks {', '.join(missing)}: it needs {REFINE_KEYS}")
+    weights = args.weights or _default_weights()
+    refiner = Refiner.from_weights(weights, compilation_cache=args.cache)
+    rgb0, rgb1 = io.read_image(args.image0), io.read_image(args.image1)
+    out = refiner.refine(
+        rgb0, rgb1, data["keypoints0"], data["keypoints1"], data.get("scores"),
+        threshold=args.threshold, resize=args.resize, square=args.square, scale_from=args.scale_from,
+    )  # fmt: skip
+    np.savez(args.output, **{k: np.asarray(v) for k, v in out.items()})
+    n_in = len(data["keypoints0"])
+    print(
+        f"{len(out['keypoints0'])} refined matches from {n_in}" + (" keypoints + scores" if "scores" in data else " matches")
+        + f", direction {out['direction']}, scale {out['scale']:.3f} ({args.scale_from}), {out['seconds']:.2f} s -> {args.output}",
+        flush=True,
+    )  # fmt: skip
+    return 0
+
+
 def cmd_reconstruct(args) -> int:
     from .sfm import ReconstructionError, Settings, reconstruct
 
@@ -316,9 +354,15 @@ def cmd_eval(args) -> int:
     from .evaluation import pipelines
 
     pairs = _pairs_for(args)
+    if args.refine and not args.sift:
+        raise ValueError("--refine refines another matcher's matches: use it with --sift (the model refines its own matches already)")
     if args.sift:
         matcher = pipelines.SIFTMatcher()
         label = "OpenCV SIFT"
+        if args.refine:
+            weights = args.weights or _default_weights()
+            matcher = pipelines.RefinedMatcher(matcher, weights, resize=args.resize, square=args.square, scale_from=args.scale_from)
+            label = f"OpenCV SIFT + Ada ({Path(weights).name})"
     else:
         weights = args.weights or _default_weights()
         matcher = pipelines.AdaMatcherMatcher(
@@ -330,7 +374,7 @@ def cmd_eval(args) -> int:
             compute_dtype="bfloat16" if args.bf16 else "float32",
         )
         label = f"AdaMatcher-JAX ({matcher.settings['weights']})"
-    out = args.out or f"eval/{args.benchmark}_{'sift' if args.sift else 'adamatcher'}"
+    out = args.out or f"eval/{args.benchmark}_{('sift_ada' if args.refine else 'sift') if args.sift else 'adamatcher'}"
     s = pipelines.evaluate(
         pairs, matcher, out, benchmark=args.benchmark, protocol={"ransac_runs": args.ransac_runs}, overwrite=args.overwrite
     )
@@ -450,6 +494,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--subset", default="all", choices=["all", "i", "v"], help="HPatches subset")
     common(e)
     e.add_argument("--sift", action="store_true", help="evaluate the OpenCV SIFT baseline instead of the model")
+    e.add_argument("--refine", action="store_true", help="with --sift: refine SIFT's matches with the model (Ada as a refinement stage)")
+    e.add_argument("--scale-from", default="matches", choices=["matches", "coarse"], help="--refine: the scale between the images from")
     e.add_argument(
         "--assignment", default=None, choices=["adaptive", "one_to_one"], help="coarse assignment (ablation; default: the weights' own)"
     )
@@ -457,6 +503,19 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", help="output directory (default eval/<benchmark>_<method>)")
     e.add_argument("--overwrite", action="store_true", help="recompute and replace results of other settings")
     e.set_defaults(func=cmd_eval)
+
+    rf = sub.add_parser("refine", help="refine another matcher's matches (MATCHES.npz) with the model's scale-aligned refinement")
+    rf.add_argument("image0")
+    rf.add_argument("image1")
+    rf.add_argument("matches", help=f"an .npz with {REFINE_KEYS}, in original pixels")
+    rf.add_argument("--output", required=True, help="refined matches .npz (keypoints0/1, std, index0/1, direction, scale, seconds)")
+    rf.add_argument("--threshold", type=float, default=0.2, help="with scores: row / column matches above this score")
+    rf.add_argument("--scale-from", default="matches", choices=["matches", "coarse"], help="the scale between the images from")
+    rf.add_argument("--weights", help=WEIGHTS_HELP)
+    rf.add_argument("--resize", type=_resize, default=832, help="longest side of the model input (default 832) or 'none'")
+    rf.add_argument("--no-square", dest="square", action="store_false", help="pad each side to a multiple of 32 only")
+    rf.add_argument("--no-cache", dest="cache", action="store_false", help="do not use the persistent compilation cache")
+    rf.set_defaults(func=cmd_refine)
 
     c = sub.add_parser("convert", help="convert an official checkpoint (needs torch for .ckpt) or a train.py checkpoint (RUN@STEP) to .npz")
     c.add_argument("checkpoint", help="official .ckpt/.pth, .npz, a train.py run directory, or RUN@STEP")

@@ -105,7 +105,9 @@ class AdaMatcherConfig:
         if not topk or any(not isinstance(k, int) or k < 1 for k in topk):
             raise ValueError(f"quadtree_topk must be whole numbers >= 1 (coarsest level first), got {self.quadtree_topk!r}")
         if self.aspan_pool not in (1, 2, 4) or self.aspan_group not in (1, 2, 4):
-            raise ValueError(f"aspan_pool and aspan_group must be 1, 2 or 4 (they divide every 1/8 grid), got {self.aspan_pool}, {self.aspan_group}")
+            raise ValueError(
+                f"aspan_pool and aspan_group must be 1, 2 or 4 (they divide every 1/8 grid), got {self.aspan_pool}, {self.aspan_group}"
+            )
         if self.aspan_samples < 1:
             raise ValueError(f"aspan_samples must be >= 1, got {self.aspan_samples}")
         for name in ("max_matches", "fine_chunk"):

@@ -26,7 +26,14 @@ from .config import AdaMatcherConfig
 from .nn.model import AdaMatcher
 
 _SEQ = re.compile(r"^(.*)_(\d+)$")
-_LEAF = {"kernel": "weight", "scale": "weight", "bias": "bias", "mean": "running_mean", "var": "running_var", "level_weights": "level_weights"}
+_LEAF = {
+    "kernel": "weight",
+    "scale": "weight",
+    "bias": "bias",
+    "mean": "running_mean",
+    "var": "running_var",
+    "level_weights": "level_weights",
+}
 
 
 class CheckpointError(ValueError):

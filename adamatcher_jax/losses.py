@@ -326,7 +326,9 @@ def flow_terms(flows0, flows1, gt: GroundTruth, hw0, hw1):
     for r0, r1 in zip(flows0, flows1, strict=True):
         f0, v0 = decode_flow(r0, hw1)
         f1, v1 = decode_flow(r1, hw0)
-        total = total + 0.5 * (flow_loss(f0, v0, gt.coarse.valid0, gt.coarse.target0, hw1[1]) + flow_loss(f1, v1, gt.coarse.valid1, gt.coarse.target1, hw0[1]))
+        total = total + 0.5 * (
+            flow_loss(f0, v0, gt.coarse.valid0, gt.coarse.target0, hw1[1]) + flow_loss(f1, v1, gt.coarse.valid1, gt.coarse.target1, hw0[1])
+        )
     return total
 
 

@@ -1,6 +1,7 @@
 """Inference profile per stage: wall time, XLA cost-model FLOPs and bytes, achieved FLOP/s.
 
     python benchmarks/profile_inference.py [--cases 480x640,640pad,832pad] [--repeats 5] [--weights W | --preset tiny]
+    python benchmarks/profile_inference.py --variants linear,full,quadtree,aspan,loftr [--cases ...]
 
 Each stage is its own jitted function fed with the previous stage's outputs (eval mode, the
 model's matmul precision): backbone (both images), interaction (position encoding + co-visible
@@ -10,6 +11,14 @@ The float32 matmul rate of this machine is measured in the same run (a jitted 20
 chain), and every stage's cost-model FLOP/s is given as a fraction of it. The inputs are those of
 `benchmarks/inference.py` (default weights: the fixture weights = the official outdoor config).
 Prints a table per case and writes benchmarks/results/profile_inference_<device>.json.
+
+--variants: the cost of each interaction variant instead (`AdaMatcherConfig.attention` linear /
+full / quadtree / aspan, and `loftr` = the LoFTR interaction with linear attention), each in the
+outdoor config with the official weights wherever its parameters have their names and shapes (the
+rest random; the cost does not depend on the values, the match count and the refinement canvas do
+a little): cost-model GFLOPs and ms of the interaction module and of the whole forward pass, and
+XLA's buffer assignment of the whole forward (arguments + outputs + temporaries: the peak memory
+of the program). Writes benchmarks/results/profile_variants_<device>.json.
 """
 
 from __future__ import annotations
@@ -121,6 +130,111 @@ def profile_case(model, im0, im1, mask0, mask1, repeats: int) -> dict:
     return out
 
 
+VARIANTS = {
+    "linear": {},
+    "full": {"attention": "full"},
+    "quadtree": {"attention": "quadtree"},
+    "aspan": {"attention": "aspan"},
+    "loftr": {"interaction": "loftr"},
+}
+
+
+def variant_model(name: str, weights: Path):
+    """The outdoor model of a variant, with the official weights of every parameter it shares."""
+    import dataclasses
+
+    import jax.numpy as jnp
+    import numpy as np
+    from flax import nnx
+
+    from adamatcher_jax.convert import _expected_torch_shape, _to_ours, read_state_dict, strip_prefixes, torch_key
+    from adamatcher_jax.nn.model import AdaMatcher
+
+    if name not in VARIANTS:
+        raise SystemExit(f"unknown variant {name!r}: choose from {', '.join(VARIANTS)}")
+    base = __import__("adamatcher_jax.convert", fromlist=["load_official"]).load_official(weights)
+    model = AdaMatcher(dataclasses.replace(base.cfg, **VARIANTS[name]), rngs=nnx.Rngs(0))
+    sd = strip_prefixes(read_state_dict(weights))
+    state = nnx.state(model)
+    shared = 0
+    for path, var in nnx.to_flat_state(state):
+        key, leaf = torch_key(path), str(path[-1])
+        if key in sd and tuple(np.shape(sd[key])) == _expected_torch_shape(leaf, var.shape):
+            var.set_value(jnp.asarray(_to_ours(leaf, np.asarray(sd[key])), jnp.float32))
+            shared += 1
+    nnx.update(model, state)
+    model.eval()
+    return model, shared
+
+
+def profile_variant(model, im0, im1, mask0, mask1, repeats: int) -> dict:
+    """Interaction and whole-forward cost of one model (see --variants)."""
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+    from train_throughput import _median_ms
+
+    fns = _stage_functions(model)
+    _, state = nnx.split(model)
+    im0, im1 = jnp.asarray(im0, jnp.float32), jnp.asarray(im1, jnp.float32)
+    mask0 = jnp.ones(im0.shape[:2], bool) if mask0 is None else jnp.asarray(mask0, bool)
+    mask1 = jnp.ones(im1.shape[:2], bool) if mask1 is None else jnp.asarray(mask1, bool)
+    res = {}
+    with jax.default_matmul_precision(model.cfg.precision):
+        feats = xla_options.jit(fns["backbone"])(state, im0, im1)
+        for name, fn, args in (
+            ("interaction", fns["interaction"], (feats, mask0, mask1)),
+            ("whole", fns["whole"], (im0, im1, mask0, mask1)),
+        ):
+            t = time.perf_counter()
+            compiled = xla_options.jit(fn).lower(state, *args).compile()
+            compile_s = time.perf_counter() - t
+            value = jax.block_until_ready(compiled(state, *args))
+            ms = _median_ms(lambda c=compiled, a=args: c(state, *a), repeats)
+            mem = compiled.memory_analysis()
+            peak = None if mem is None else int(mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes)
+            res[name] = {"ms": ms, "compile_s": compile_s, "peak_bytes": peak, **_cost(compiled)}
+    return {"stages": res, "matches": int(jnp.sum(value.valid))}
+
+
+def main_variants(a) -> int:
+    import jax
+    from inference import _inputs
+
+    w = Path(a.weights) if a.weights else SHARED / "reference" / "weights.npz"
+    results = []
+    print(
+        f"{'variant':>9} {'case':>8} {'inter GFLOP':>11} {'inter ms':>9} {'whole GFLOP':>11} {'whole ms':>9} {'peak MB':>8} {'matches':>7}"
+    )
+    for name in a.variants.split(","):
+        model, shared = variant_model(name, w)
+        for case in a.cases.split(","):
+            im0, im1, kw = _case_inputs(case, _inputs)
+            r = {"variant": name, "case": case, "hw0": list(im0.shape[:2]), "official_leaves": shared}
+            r.update(profile_variant(model, im0, im1, kw.get("mask0"), kw.get("mask1"), a.repeats))
+            results.append(r)
+            i, wh = r["stages"]["interaction"], r["stages"]["whole"]
+            peak = wh["peak_bytes"] / 1e6 if wh["peak_bytes"] else float("nan")
+            cost = f"{i['flops'] / 1e9:11.2f} {i['ms']:9.1f} {wh['flops'] / 1e9:11.2f} {wh['ms']:9.1f}"
+            print(f"{name:>9} {case:>8} {cost} {peak:8.0f} {r['matches']:7d}", flush=True)
+    meta = {
+        "benchmark": "profile_variants",
+        "weights": str(w),
+        "repeats": a.repeats,
+        "device": str(jax.devices()[0]),
+        "jax": jax.__version__,
+        "machine": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "cpus_used": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+    out = Path(a.output or REPO / "benchmarks" / "results" / f"profile_variants_{jax.devices()[0].platform}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"meta": meta, "results": results}, indent=2))
+    print(f"wrote {out}")
+    return 0
+
+
 def refinement_canvas(cfg, scale):
     from adamatcher_jax.matching import refinement
 
@@ -150,7 +264,10 @@ def main(argv=None):
     ap.add_argument("--weights", default=None, help="default: shared/reference/weights.npz (official outdoor config)")
     ap.add_argument("--preset", default=None, help="random weights of a preset instead (e.g. tiny, for a quick run)")
     ap.add_argument("--output", default=None)
+    ap.add_argument("--variants", default=None, help="comma list of interaction variants to cost: " + ",".join(VARIANTS))
     a = ap.parse_args(argv)
+    if a.variants:
+        return main_variants(a)
     import jax
     from flax import nnx
     from inference import _inputs

@@ -250,7 +250,9 @@ def test_aspan_local_window_equals_direct_gather_and_global_is_pooled_attention(
     # global: both sides pooled 2x2 (valid tokens), full attention, nearest upsampling
     qs, ks, vs = _grids(q, k, v, q_hw, kv_hw, np.asarray(qm), np.asarray(km), 2)  # valid queries pooled
     (qp, _), (kp, kpm), vp = qs[1], ks[1], vs[1]
-    pooled = _full_ref(qp.reshape(-1, 2, 4), kp.reshape(-1, 2, 4), vp.reshape(-1, 2, 4), jnp.ones(qp.shape[0] * qp.shape[1]), jnp.asarray(kpm.reshape(-1)))
+    pooled = _full_ref(
+        qp.reshape(-1, 2, 4), kp.reshape(-1, 2, 4), vp.reshape(-1, 2, 4), jnp.ones(qp.shape[0] * qp.shape[1]), jnp.asarray(kpm.reshape(-1))
+    )
     up = jnp.repeat(jnp.repeat(pooled.reshape(2, 4, 2, 4), 2, 0), 2, 1).reshape(lq, 2, 4)
     np.testing.assert_allclose(g, up * qm[:, None, None], rtol=1e-5, atol=1e-5)
 

@@ -9,7 +9,9 @@ import pytest
 from flax import nnx
 
 from adamatcher_jax import AdaMatcher
-from adamatcher_jax.config import PRESETS, small, tiny
+from adamatcher_jax.config import PRESETS, AdaMatcherConfig, small, tiny
+
+from .conftest import REPO
 
 
 def _params(cfg):
@@ -107,3 +109,23 @@ def test_run_config_is_typed_frozen_and_checks_nested_keys():
     from adamatcher_jax.config import tiny
 
     assert RunConfig.from_dict({}) == RunConfig() and RunConfig().model_config() == tiny()
+
+
+def test_attention_and_interaction_choices_are_checked_and_reach_the_model():
+    from adamatcher_jax.training.run_config import load_config
+
+    cfg = load_config(REPO / "configs" / "experiments" / "attention_quadtree_256.json", ["model.overrides.quadtree_topk=[4,2]"])
+    mc = cfg.model_config()
+    assert (mc.attention, mc.quadtree_topk, mc.interaction) == ("quadtree", (4, 2), "cfi")
+    assert mc.attention_options.quadtree_topk == (4, 2)
+    assert AdaMatcherConfig.from_dict(json.loads(mc.to_json())) == mc  # a saved config keeps the choice
+    loftr = load_config(REPO / "configs" / "experiments" / "attention_loftr_256.json").model_config()
+    assert (loftr.attention, loftr.interaction) == ("linear", "loftr")
+    for bad, msg in (
+        ({"attention": "softmax"}, "attention must be"),
+        ({"interaction": "superglue"}, "interaction must be"),
+        ({"quadtree_topk": ()}, "quadtree_topk"),
+        ({"aspan_pool": 3}, "aspan_pool"),
+    ):
+        with pytest.raises(ValueError, match=msg):
+            tiny(**bad)

@@ -7,12 +7,11 @@ import pytest
 from flax import nnx
 
 from adamatcher_jax import AdaMatcher, tiny
-from adamatcher_jax.api import functional
 from adamatcher_jax.losses import dual_softmax_loss
 from adamatcher_jax.matching import assignment, refinement
 from adamatcher_jax.supervision import homography_ground_truth, one_to_one_targets
 
-from .conftest import DATA, REPO, require, steps_on_one_pair
+from .conftest import DATA, REPO, require
 
 ZOOM2 = np.array([[2.0, 0, -64.0], [0, 2.0, -64.0], [0, 0, 1]], np.float32)  # 2x zoom about the centre of 128x128
 
@@ -69,18 +68,8 @@ def test_dual_softmax_loss_and_rows():
     assert float(refinement.refine_scale(jnp.float32(3.0), tiny())) == 3.0 and len(refinement.refine_canvases(tiny())) > 1
 
 
-@pytest.mark.slow
-def test_one_to_one_training_steps_lower_the_loss_and_the_model_matches():
-    cfg = tiny(assignment="one_to_one", scale_alignment=False)
-    gd, state, batch, m = steps_on_one_pair(cfg, require(DATA / "natural"))
-    # the one-to-one objective ran (only it reports its positives), in direction 0
-    assert float(m["matching_direction"]) == 0 and float(m["one_to_one_positives"]) > 0 and float(m["fine_rows"]) > 0
-    # inference of the trained ablation: direction 0, only valid finite matches
-    trained = nnx.merge(gd, state.params, state.rest)
-    trained.eval()
-    apply, variables = functional(trained)  # jitted: the eager call took 3x longer
-    out = jax.jit(apply)(variables, jnp.asarray(batch["image0"][0]), jnp.asarray(batch["image1"][0]))
-    assert int(out.direction) == 0 and np.isfinite(np.asarray(out.keypoints0)).all()
+# The one-to-one training steps (loss falls, direction 0, the trained model matches) run with the
+# LoFTR interaction in tests/test_variants_model.py::test_variant_trains (the ablation's baseline row).
 
 
 def test_shipped_paper_effect_configs_differ_only_in_assignment():

@@ -9,11 +9,12 @@ Readers return `Pair` records; `evaluate(pairs, matcher, out_dir)` matches every
 
 from .readers import Pair, homography_index, hpatches, megadepth_scene_info, pose_pairs, scannet_test
 from .reports import describe, markdown_table, plot_accuracy
-from .runner import AdaMatcherMatcher, SIFTMatcher, evaluate, versions
+from .runner import AdaMatcherMatcher, RefinedMatcher, SIFTMatcher, evaluate, versions
 
 __all__ = [
     "AdaMatcherMatcher",
     "Pair",
+    "RefinedMatcher",
     "SIFTMatcher",
     "describe",
     "evaluate",

@@ -100,6 +100,33 @@ class AdaMatcherMatcher:
         return r.keypoints0, r.keypoints1, r.confidence
 
 
+class RefinedMatcher:
+    """Another matcher's matches refined by the model (`refiner.Refiner`: Ada as a refinement
+    stage). After each call, `split` holds the seconds of matching and refinement."""
+
+    def __init__(self, base, weights, resize: int | None = 832, square: bool = True, scale_from: str = "matches"):
+        from ..refiner import Refiner
+
+        self.base, self.weights = base, str(weights)
+        self.resize, self.square, self.scale_from = resize, square, scale_from
+        self.refiner = Refiner.from_weights(weights)
+        self.split = {}
+
+    @property
+    def settings(self):
+        digest = hashlib.sha256(Path(self.weights).read_bytes()).hexdigest()[:16]
+        ada = {"weights": Path(self.weights).name, "weights_sha256": digest, "resize": self.resize, "square": self.square}
+        return {**self.base.settings, "refined_by": {"matcher": "adamatcher-jax", **ada, "scale_from": self.scale_from}}
+
+    def __call__(self, path0, path1):
+        t = time.perf_counter()
+        k0, k1, conf = self.base(path0, path1)
+        t1 = time.perf_counter()
+        r = self.refiner.refine(str(path0), str(path1), k0, k1, resize=self.resize, square=self.square, scale_from=self.scale_from)
+        self.split = {"matching": t1 - t, "refinement": time.perf_counter() - t1, "refine_model": r["seconds"]}
+        return r["keypoints0"], r["keypoints1"], np.asarray(conf)[r["index0"]]
+
+
 # ------------------------------------------------------------------ runner
 
 
@@ -131,22 +158,29 @@ def _evaluate_pair(p, matcher, cache, protocol, overwrite):
     if f.exists() and not overwrite:
         z = np.load(f)
         k0, k1, conf, secs = z["k0"], z["k1"], z["conf"], float(z["seconds"])
+        split = json.loads(str(z["split"])) if "split" in z.files else {}
     else:
         t = time.perf_counter()
         k0, k1, conf = matcher(p.image0, p.image1)
         secs = time.perf_counter() - t
-        np.savez(f, k0=k0, k1=k1, conf=conf, seconds=secs, id=p.id)
+        split = dict(getattr(matcher, "split", {}))  # a matcher's own breakdown of secs (RefinedMatcher)
+        np.savez(f, k0=k0, k1=k1, conf=conf, seconds=secs, id=p.id, split=json.dumps(split))
     rec = {"id": p.id, "matches": int(len(k0)), "seconds": secs}
+    if split:
+        rec["split"] = split
+    t_ransac = time.perf_counter()
     if p.kind == "homography":
         img = cv2.imread(str(p.image0), cv2.IMREAD_GRAYSCALE)
         if img is None:
             raise ValueError(f"cannot read {p.image0}")
         H = metrics.estimate_homography(k0, k1, protocol["ransac_homography_px"])
         e = metrics.corner_error(H, p.H_0to1, img.shape[:2])
+        rec["ransac_seconds"] = time.perf_counter() - t_ransac
         m = metrics.mma(k0, k1, p.H_0to1)
         rec.update(corner_error=e, **m, **{"loc_err@5": metrics.localisation_error(k0, k1, p.H_0to1)})
         return rec, m
     e = metrics.pose_error(k0, k1, p.K0, p.K1, p.T_0to1, protocol["ransac_pose_px"], protocol["ransac_conf"], protocol["ransac_runs"])
+    rec["ransac_seconds"] = (time.perf_counter() - t_ransac) / protocol["ransac_runs"]
     pr = metrics.epipolar_precision(k0, k1, p.T_0to1, p.K0, p.K1)
     rec.update(pose_error=e, **pr)
     return rec, pr

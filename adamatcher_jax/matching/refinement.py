@@ -53,6 +53,28 @@ def gather_windows(f2, cells, w8: int):
     return win.reshape(cells.shape[0], WINDOW * WINDOW, f2.shape[-1])
 
 
+def sample_windows(f2, centres):
+    """5x5 windows of f2 [H2, W2, C] at fractional centres [K, 2] (x, y) in 1/2-resolution pixels,
+    bilinearly interpolated (zero outside the map, as `gather_windows`' padding) -> [K, 25, C].
+    At integer centres (4 * cell) the result is `gather_windows`' exactly (weights 1 and 0);
+    differentiable with respect to the centres."""
+    h, w, c = f2.shape
+    off = jnp.arange(WINDOW, dtype=jnp.float32) - WINDOW // 2
+    xs = centres[:, 0, None, None] + off[None, None, :]  # [K, 1, 5]
+    ys = centres[:, 1, None, None] + off[None, :, None]  # [K, 5, 1]
+    x0, y0 = jnp.floor(xs), jnp.floor(ys)
+    flat = f2.reshape(h * w, c)
+    out = 0.0
+    for dy in (0, 1):
+        for dx in (0, 1):
+            cx, cy = x0 + dx, y0 + dy
+            wgt = (1.0 - jnp.abs(xs - cx)) * (1.0 - jnp.abs(ys - cy))  # [K, 5, 5]
+            inside = (cx >= 0) & (cx <= w - 1) & (cy >= 0) & (cy <= h - 1)
+            idx = (jnp.clip(cy, 0, h - 1) * w + jnp.clip(cx, 0, w - 1)).astype(jnp.int32)
+            out = out + jnp.where(inside, wgt, 0.0)[..., None] * flat[idx]
+    return out.reshape(centres.shape[0], WINDOW * WINDOW, c)
+
+
 def resample_matrix(nw, canvas: int):
     """[canvas, 5] bilinear (align_corners=True) taps from 5 samples to nw samples; rows >= nw are 0.
 

@@ -204,7 +204,9 @@ class MultiHeadAttention(nnx.Module):
 
     def __call__(self, q, k, v, kv_mask=None):
         attend = full_attention if self.full else linear_attention
-        msg = attend(_heads(self.q_proj(q), self.nhead), _heads(self.k_proj(k), self.nhead), _heads(self.v_proj(v), self.nhead), None, kv_mask)
+        msg = attend(
+            _heads(self.q_proj(q), self.nhead), _heads(self.k_proj(k), self.nhead), _heads(self.v_proj(v), self.nhead), None, kv_mask
+        )
         return self.merge(_merge_heads(msg))
 
 

@@ -90,10 +90,17 @@ class FineModule(nnx.Module):
         fc = self.down_proj(coarse_token)
         return win @ kernel[:d] + (fc @ kernel[d:] + self.merge_feat.bias[...])[:, None, :]
 
-    def windows(self, pair: FinePair, cell0, cell1, direction):
-        """Merged windows of both images; returns (query, other) according to the direction."""
-        win0 = refinement.gather_windows(pair.f2_0, cell0, pair.w0)
-        win1 = refinement.gather_windows(pair.f2_1, cell1, pair.w1)
+    def windows(self, pair: FinePair, cell0, cell1, direction, centres=None):
+        """Merged windows of both images; returns (query, other) according to the direction.
+        centres: None (windows at the cells' grid points) or (c0, c1), each [K, 2] (x, y) in
+        1/2-resolution pixels: windows sampled there (`refinement.sample_windows`; the cells then
+        only pick the coarse tokens). Used to refine another matcher's keypoints."""
+        if centres is None:
+            win0 = refinement.gather_windows(pair.f2_0, cell0, pair.w0)
+            win1 = refinement.gather_windows(pair.f2_1, cell1, pair.w1)
+        else:
+            win0 = refinement.sample_windows(pair.f2_0, centres[0])
+            win1 = refinement.sample_windows(pair.f2_1, centres[1])
         m0 = self.merge(win0, pair.y0[cell0])
         m1 = self.merge(win1, pair.y1[cell1])
         d1 = direction == 1
@@ -111,8 +118,8 @@ class FineModule(nnx.Module):
         o = ca(o, q, short=short)  # sequential: uses the updated query
         return (q_self, o_self), (q, o)
 
-    def chunk(self, pair: FinePair, cell0, cell1, direction, nw, canvas: int, *, short: bool = False):
-        _, (q, o) = self.windows(pair, cell0, cell1, direction)
+    def chunk(self, pair: FinePair, cell0, cell1, direction, nw, canvas: int, *, short: bool = False, centres=None):
+        _, (q, o) = self.windows(pair, cell0, cell1, direction, centres)
         _, (q, o) = self.attend(q, o, short=short)
         rel, std, *_ = refinement.heatmap_expectation(self.head, o, q[:, (refinement.WINDOW**2) // 2], nw, canvas)
         return rel, std
@@ -140,10 +147,12 @@ class FineModule(nnx.Module):
         chunk: int,
         differentiable: bool = False,
         batch_axis: str | None = None,
+        centres=None,
     ) -> FineOutput:
         """Refine K slots. Slots [0, num_valid) must hold the valid matches (invalid ones follow).
 
         pair: `FinePair`; cell_i [K] int32; direction [] int32; scale [] f32.
+        centres: optional (c0, c1) window centres [K, 2] in 1/2-resolution pixels (`windows`).
         batch_axis: name of an enclosing vmap over pairs; the canvas and the number of chunks are
         then the batch's maximum, so the switch and the loop stay unbatched (one canvas computed).
         """
@@ -153,6 +162,7 @@ class FineModule(nnx.Module):
         kp = n_chunks * chunk
         c0 = jnp.pad(cell0, (0, kp - k))
         c1 = jnp.pad(cell1, (0, kp - k))
+        cen = None if centres is None else tuple(jnp.pad(c, ((0, kp - k), (0, 0))) for c in centres)
 
         def branch(canvas):
             def run():
@@ -161,7 +171,8 @@ class FineModule(nnx.Module):
                     s = i * chunk
                     cc0 = jax.lax.dynamic_slice(c0, (s,), (chunk,))
                     cc1 = jax.lax.dynamic_slice(c1, (s,), (chunk,))
-                    r, d = self.chunk(pair, cc0, cc1, direction, nw, canvas, short=True)
+                    ce = None if cen is None else tuple(jax.lax.dynamic_slice(c, (s, 0), (chunk, 2)) for c in cen)
+                    r, d = self.chunk(pair, cc0, cc1, direction, nw, canvas, short=True, centres=ce)
                     rel = jax.lax.dynamic_update_slice(rel, r, (s, 0))
                     std = jax.lax.dynamic_update_slice(std, d, (s,))
                     return i + 1, rel, std
@@ -179,7 +190,7 @@ class FineModule(nnx.Module):
             # One static pass on the largest canvas (exact for every nW, masked). The reverse pass of
             # a lax.switch over the canvases measured ~9x slower than this single branch on CPU
             # (tiny preset, 307 rows at nW = 15: 3.9 s vs 0.44 s), so training does not switch.
-            rel, std = self.chunk(pair, c0, c1, direction, nw, canvas_sizes[-1])
+            rel, std = self.chunk(pair, c0, c1, direction, nw, canvas_sizes[-1], centres=cen)
             return FineOutput(rel[:k], std[:k])
         branches = [branch(c) for c in canvas_sizes]
         idx = refinement.canvas_index(nw, canvas_sizes)

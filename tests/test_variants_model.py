@@ -1,0 +1,96 @@
+"""Every attention variant and the LoFTR interaction inside the model: a few training steps lower
+the loss (with the variant's own loss terms), the saved config keeps the choice, inference runs
+batched (`match_batch`) and exported."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from adamatcher_jax import AdaMatcher, tiny
+from adamatcher_jax.api import functional
+from adamatcher_jax.convert import save_npz
+
+from .conftest import DATA, require, steps_on_one_pair
+
+pytestmark = pytest.mark.slow
+
+VARIANTS = [
+    ("quadtree", "cfi", {}),
+    ("aspan", "cfi", {}),
+    # the ablation's baseline row: LoFTR's interaction with one-to-one assignment and the fixed
+    # window (here with full attention, which the CFI decoder also runs at inference below)
+    ("full", "loftr", {"assignment": "one_to_one", "scale_alignment": False}),
+]
+
+
+@pytest.mark.parametrize("attention,interaction,extra", VARIANTS)
+def test_variant_trains(attention, interaction, extra):
+    cfg = tiny(attention=attention, interaction=interaction, **extra)
+    gd, state, batch, m = steps_on_one_pair(cfg, require(DATA / "natural"))
+    if interaction == "loftr":
+        assert float(m["cas"]) == 0.0, "the LoFTR interaction predicts no co-visibility: no L_cas"
+    else:
+        assert float(m["cas"]) > 0.0
+    if attention == "aspan":
+        assert np.isfinite(float(m["flow"])) and float(m["flow"]) > 0.0
+    else:
+        assert "flow" not in m
+    if extra.get("assignment") == "one_to_one":
+        # the one-to-one objective ran (only it reports its positives), in direction 0
+        assert float(m["matching_direction"]) == 0 and float(m["one_to_one_positives"]) > 0 and float(m["fine_rows"]) > 0
+        # inference of the trained ablation: direction 0, only valid finite matches
+        trained = nnx.merge(gd, state.params, state.rest)
+        trained.eval()
+        apply, variables = functional(trained)
+        out = jax.jit(apply)(variables, jnp.asarray(batch["image0"][0]), jnp.asarray(batch["image1"][0]))
+        assert int(out.direction) == 0 and np.isfinite(np.asarray(out.keypoints0)).all()
+
+
+def test_parameters_of_each_variant():
+    """The variants add exactly their own parameters to the official tree."""
+
+    def names(**kw):
+        m = nnx.eval_shape(lambda: AdaMatcher(tiny(**kw), rngs=nnx.Rngs(0)))
+        return {".".join(map(str, p)) for p, _ in nnx.to_flat_state(nnx.state(m, nnx.Param))}
+
+    base = names()
+    assert names(attention="full") == base
+    qt = names(attention="quadtree") - base
+    assert qt == {f"feature_interaction.layers{s}.{i}.level_weights" for s in (1, 3) for i in (0, 1)}
+    asp = names(attention="aspan") - base
+    assert {n for n in asp if "flow_head" in n} == {
+        f"feature_interaction.layers{s}.1.flow_head_{j}.kernel" for s in (1, 3) for j in (0, 2)
+    }, "flow heads on the cross layers only"
+    loftr = names(interaction="loftr")
+    assert not any("decoder" in n or "cas_module" in n for n in loftr)
+    assert len({n.split(".")[2] for n in loftr if n.startswith("feature_interaction.layers.")}) == 8
+
+
+def test_saved_config_keeps_the_variant_and_batched_and_exported_matching_agree(tmp_path):
+    attention, interaction = "quadtree", "cfi"  # the grid variant with its own parameters
+    from adamatcher_jax import Matcher
+    from adamatcher_jax.export import export_matcher
+
+    model = AdaMatcher(tiny(attention=attention, interaction=interaction, max_matches=64), rngs=nnx.Rngs(1))
+    model.eval()
+    save_npz(model, tmp_path / "m.npz")
+    matcher = Matcher.from_weights(tmp_path / "m.npz", compilation_cache=False)
+    assert (matcher.model.cfg.attention, matcher.model.cfg.interaction) == (attention, interaction)
+    rng = np.random.default_rng(0)
+    a = (rng.random((64, 96, 3)) * 255).astype(np.uint8)
+    b = np.ascontiguousarray(a[:, ::-1])
+    one = matcher.match(a, b, resize=96)
+    both = matcher.match_batch([(a, b), (b, a)], resize=96)
+    assert len(one) > 0
+    np.testing.assert_allclose(both[0].keypoints0, one.keypoints0, atol=1e-3)
+    np.testing.assert_allclose(both[0].keypoints1, one.keypoints1, atol=1e-3)
+    # exported (jax.export), the program gives the matcher's matches
+    exp = export_matcher(matcher.model, (96, 96))
+    _, _, p0, p1 = matcher.prepare(a, b, resize=96)
+    out = exp.call(p0.image, p1.image, p0.mask, p1.mask, p0.scale, p1.scale)
+    v = np.asarray(out["valid"])
+    np.testing.assert_allclose(np.asarray(out["keypoints0"])[v], one.keypoints0, atol=1e-3)
