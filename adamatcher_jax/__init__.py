@@ -39,7 +39,7 @@ _SUBMODULES = {
 }  # fmt: skip
 
 __all__ = sorted(_WHERE)
-__version__ = "0.2.0"  # the single source: pyproject.toml reads it, CHANGELOG.md describes it
+__version__ = "0.3.0"  # the single source: pyproject.toml reads it, CHANGELOG.md describes it
 
 
 def __getattr__(name: str):

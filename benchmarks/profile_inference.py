@@ -167,8 +167,9 @@ def variant_model(name: str, weights: Path):
     return model, shared
 
 
-def profile_variant(model, im0, im1, mask0, mask1, repeats: int) -> dict:
-    """Interaction and whole-forward cost of one model (see --variants)."""
+def profile_variant(model, im0, im1, mask0, mask1, repeats: int, timed: bool = True) -> dict:
+    """Interaction and whole-forward cost of one model (see --variants); timed=False: compile
+    only (cost model and buffer assignment, no run: ms and matches None)."""
     import jax
     import jax.numpy as jnp
     from flax import nnx
@@ -189,12 +190,14 @@ def profile_variant(model, im0, im1, mask0, mask1, repeats: int) -> dict:
             t = time.perf_counter()
             compiled = xla_options.jit(fn).lower(state, *args).compile()
             compile_s = time.perf_counter() - t
-            value = jax.block_until_ready(compiled(state, *args))
-            ms = _median_ms(lambda c=compiled, a=args: c(state, *a), repeats)
+            value, ms = None, None
+            if timed:
+                value = jax.block_until_ready(compiled(state, *args))
+                ms = _median_ms(lambda c=compiled, a=args: c(state, *a), repeats)
             mem = compiled.memory_analysis()
             peak = None if mem is None else int(mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes)
             res[name] = {"ms": ms, "compile_s": compile_s, "peak_bytes": peak, **_cost(compiled)}
-    return {"stages": res, "matches": int(jnp.sum(value.valid))}
+    return {"stages": res, "matches": None if value is None else int(jnp.sum(value.valid))}
 
 
 def main_variants(a) -> int:
@@ -211,16 +214,19 @@ def main_variants(a) -> int:
         for case in a.cases.split(","):
             im0, im1, kw = _case_inputs(case, _inputs)
             r = {"variant": name, "case": case, "hw0": list(im0.shape[:2]), "official_leaves": shared}
-            r.update(profile_variant(model, im0, im1, kw.get("mask0"), kw.get("mask1"), a.repeats))
+            timed = f"{name}@{case}" not in (a.cost_only or "").split(",")
+            r.update(profile_variant(model, im0, im1, kw.get("mask0"), kw.get("mask1"), a.repeats, timed))
             results.append(r)
             i, wh = r["stages"]["interaction"], r["stages"]["whole"]
             peak = wh["peak_bytes"] / 1e6 if wh["peak_bytes"] else float("nan")
-            cost = f"{i['flops'] / 1e9:11.2f} {i['ms']:9.1f} {wh['flops'] / 1e9:11.2f} {wh['ms']:9.1f}"
-            print(f"{name:>9} {case:>8} {cost} {peak:8.0f} {r['matches']:7d}", flush=True)
+            ms = [f"{x:9.1f}" if x is not None else f"{'-':>9}" for x in (i["ms"], wh["ms"])]
+            cost = f"{i['flops'] / 1e9:11.2f} {ms[0]} {wh['flops'] / 1e9:11.2f} {ms[1]}"
+            print(f"{name:>9} {case:>8} {cost} {peak:8.0f} {r['matches'] if r['matches'] is not None else '-':>7}", flush=True)
     meta = {
         "benchmark": "profile_variants",
         "weights": str(w),
         "repeats": a.repeats,
+        "cost_only": a.cost_only,
         "device": str(jax.devices()[0]),
         "jax": jax.__version__,
         "machine": platform.processor() or platform.machine(),
@@ -265,6 +271,7 @@ def main(argv=None):
     ap.add_argument("--preset", default=None, help="random weights of a preset instead (e.g. tiny, for a quick run)")
     ap.add_argument("--output", default=None)
     ap.add_argument("--variants", default=None, help="comma list of interaction variants to cost: " + ",".join(VARIANTS))
+    ap.add_argument("--cost-only", default=None, help="VARIANT@CASE,...: compile only (cost model, memory), no timed run")
     a = ap.parse_args(argv)
     if a.variants:
         return main_variants(a)

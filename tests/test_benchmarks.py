@@ -4,6 +4,8 @@ import contextlib
 import importlib.util
 import io
 import json
+import subprocess
+import sys
 
 import pytest
 
@@ -231,3 +233,23 @@ def test_reconstruction_benchmark_scores_both_sift_pipelines(tmp_path, monkeypat
         assert r["seconds"]["total"] > 0 and r["points3D"] > 100
     md = mod.table(rows)
     assert "| fountain-P11 | colmap | 3 / 3 |" in md and "| fountain-P11 | sift | 3 / 3 |" in md
+
+
+def test_refine_sift_benchmark_reports_both_methods_on_every_set(tmp_path):
+    """benchmarks/refine_sift.py on one pair of each set: both methods, their figures and the
+    matching / refinement / RANSAC times, per pair type."""
+    from .conftest import DATA
+
+    require(DATA / "homography")
+    out = tmp_path / "r.json"
+    cmd = [sys.executable, str(REPO / "benchmarks" / "refine_sift.py"), "--limit", "1", "--synthetic-per-bin", "1", "--resize", "256"]
+    p = subprocess.run([*cmd, "--out", str(tmp_path / "eval"), "--output", str(out)], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads(out.read_text())["results"]
+    assert set(res) == {"homography", "strecha", "synthetic"}
+    for name, r in res.items():
+        assert r["pairs"] == 1
+        assert r["sift"]["times"]["matching"] > 0 and r["sift_ada"]["times"]["refinement"] > 0 and r["sift_ada"]["times"]["ransac"] >= 0
+        key, top = ("auc@10", 100.0) if name == "strecha" else ("acc@3px", 1.0)  # pose AUC in percent
+        assert 0.0 <= r["sift"][key] <= top and 0.0 <= r["sift_ada"][key] <= top
+    assert "sift_ada" in res["homography"]["by_type"]
