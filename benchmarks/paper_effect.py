@@ -13,8 +13,10 @@ Per bin: precision@3px, correct matches per pair, homography accuracy @3/5 px (c
 RANSAC estimate) and mean reprojection error. Prints the tables, writes JSON (benchmarks/results/
 paper_effect.json) and a plot per source (docs/figures/paper_effect_<source>.png: correct matches and
 homography accuracy vs bin, one line per model). With run directories it also plots their
-training curves (docs/figures/paper_effect_training.png) and reports their training compute hours up to
-the evaluated checkpoint (log intervals / logged step rates: pauses between sittings excluded).
+training curves (docs/figures/paper_effect[_TAG]_training.png; --per-hour: against compute
+hours, --curve-terms: a sum of loss terms instead of the total) and reports their training
+compute hours up to the evaluated checkpoint (log intervals / logged step rates: pauses between
+sittings excluded).
 """
 
 from __future__ import annotations
@@ -168,24 +170,41 @@ def training_hours(records: list, upto: int | None = None) -> float:
     return hours
 
 
-def _training(runs: dict, path: Path) -> None:
-    """Loss and validation curves of the runs (name -> run directory) -> PNG."""
+def _hours_at(records: list) -> dict:
+    """Step -> training compute hours up to it (the accounting of `training_hours`)."""
+    out, hours, prev = {}, 0.0, 0
+    for r in records:
+        if r.get("steps_per_s"):
+            hours += (r["step"] - prev) / r["steps_per_s"] / 3600
+        prev = r["step"]
+        out[r["step"]] = hours
+    return out
+
+
+def _training(runs: dict, path: Path, *, per_hour: bool = False, terms: tuple[str, ...] = ()) -> None:
+    """Loss and validation curves of the runs (name -> run directory) -> PNG. per_hour: against
+    training compute hours instead of steps; terms: plot the sum of these loss terms (e.g. the
+    ones every compared variant has) instead of the total."""
     from adamatcher_jax.viz import line_plot, save_rgb
 
     loss, val = {}, {}
     for name, run in runs.items():
         tr, vr = _records(run)
+        at = _hours_at(tr)
+        x_of = (lambda st, at=at: at.get(st, np.nan)) if per_hour else (lambda st: st)
         if tr:
-            s = np.array([r["step"] for r in tr])
-            y = np.array([r["loss"] for r in tr])
+            s = np.array([x_of(r["step"]) for r in tr])
+            y = np.array([sum(r.get(t, np.nan) for t in terms) if terms else r["loss"] for r in tr])
             k = min(20, len(y))
             loss[name] = (s[k - 1 :], np.convolve(y, np.ones(k) / k, mode="valid"))
         if vr:
-            val[name] = ([r["step"] for r in vr], [r["val"].get("precision@3px", np.nan) for r in vr])
+            val[name] = ([x_of(r["step"]) for r in vr], [r["val"].get("precision@3px", np.nan) for r in vr])
+    xlabel = "training compute hours" if per_hour else "step"
+    what = " + ".join(terms) if terms else "training loss"
     if loss:
-        panels = [line_plot(loss, xlabel="step", ylabel="training loss (mean of 20 logs)", title="training")]
+        panels = [line_plot(loss, xlabel=xlabel, ylabel=f"{what} (mean of 20 logs)", title="training")]
         if val:
-            panels.append(line_plot(val, xlabel="step", ylabel="val precision@3px", title="validation", ylim=(0, 1)))
+            panels.append(line_plot(val, xlabel=xlabel, ylabel="val precision@3px", title="validation", ylim=(0, 1)))
         save_rgb(path, np.concatenate(panels, 1))
 
 
@@ -210,6 +229,8 @@ def main(argv=None):
         "near pairs, the bundled model and the CLI keep 4096)",
     )
     ap.add_argument("--tag", default="", help="suffix of the output names (e.g. one run per threshold)")
+    ap.add_argument("--per-hour", action="store_true", help="training curves against compute hours instead of steps")
+    ap.add_argument("--curve-terms", default="", help="comma list of loss terms the training curve sums (default: the total)")
     ap.add_argument("--output", default=None, help="JSON (default benchmarks/results/paper_effect[_TAG].json)")
     ap.add_argument("--plots", default=str(REPO / "docs" / "figures"), help="folder of the plots")
     a = ap.parse_args(argv)
@@ -240,7 +261,8 @@ def main(argv=None):
         print(f"\n## {source} pairs\n\n{_table(rows)}")
         _plot(rows, plots / f"paper_effect{tag}_{source}.png", source + (f" ({a.threshold=})" if a.threshold is not None else ""))
     if runs:
-        _training(runs, plots / "paper_effect_training.png")
+        terms = tuple(t for t in (a.curve_terms or "").split(",") if t)
+        _training(runs, plots / f"paper_effect{tag}_training.png", per_hour=a.per_hour, terms=terms)
     # compute hours of each evaluated run model up to its checkpoint (the whole log for model.npz)
     hours = {n: training_hours(_records(r)[0], st) for n, r, _, st in specs if r is not None}
     meta = {

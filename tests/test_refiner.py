@@ -105,6 +105,22 @@ def test_gradients_flow_to_the_keypoints(model, images):
     assert np.abs(moved - 1.0).max() > 1e-4
 
 
+def test_keypoints_with_scores_refine_row_and_column_matches(model):
+    refiner = Refiner(model, compilation_cache=False)
+    img = (np.random.default_rng(2).random((64, 96, 3)) * 255).astype(np.uint8)
+    k0 = np.asarray([[10.0, 10.0], [40.0, 20.0], [70.0, 50.0]], np.float32)
+    k1 = np.asarray([[12.0, 11.0], [41.0, 22.0], [69.0, 48.0], [30.0, 30.0]], np.float32)
+    s = np.full((3, 4), 0.01, np.float32)
+    s[0, 0], s[1, 1], s[2, 1], s[2, 2] = 0.9, 0.8, 0.5, 0.3  # row 2 -> col 1 (many-to-one); col 2 -> row 2
+    out = refiner.refine(img, img, k0, k1, scores=s, resize=96)
+    pairs = sorted(zip(out["index0"].tolist(), out["index1"].tolist(), strict=True))
+    assert pairs == [(0, 0), (1, 1), (2, 1), (2, 2)]
+    assert out["keypoints0"].shape == (4, 2) and np.isfinite(out["std"]).all()
+    kept = out["keypoints0"] if out["direction"] == 0 else out["keypoints1"]
+    src = k0[out["index0"]] if out["direction"] == 0 else k1[out["index1"]]
+    np.testing.assert_allclose(kept, src, atol=1e-3)  # the query side stays where it was
+
+
 def test_bad_input_gives_one_line_errors_or_an_empty_result(model):
     refiner = Refiner(model, compilation_cache=False)
     img = (np.random.default_rng(0).random((48, 64, 3)) * 255).astype(np.uint8)
@@ -135,8 +151,6 @@ def test_refine_command_and_eval_with_sift(tmp_path):
     assert len(k0) > 20
     np.savez(tmp_path / "m.npz", keypoints0=k0, keypoints1=k1)
     n0 = len(k0)
-    scores = np.eye(n0, dtype=np.float32) * 0.9  # every keypoint with its SIFT partner
-    np.savez(tmp_path / "s.npz", keypoints0=k0, keypoints1=k1, scores=scores)
     np.savez(tmp_path / "bad.npz", points=k0)
     cli = [sys.executable, "-m", "adamatcher_jax.cli"]
     r = subprocess.run(
@@ -152,13 +166,6 @@ def test_refine_command_and_eval_with_sift(tmp_path):
         d0 = int(z["direction"]) == 0  # direction 0: image 0 queries (kept), image 1 is refined
         kept, out_kept = (k0, z["keypoints0"]) if d0 else (k1, z["keypoints1"])
         np.testing.assert_allclose(out_kept, kept[z["index0"]], atol=1e-3)
-    r = subprocess.run(
-        [*cli, "refine", str(a), str(b), str(tmp_path / "s.npz"), "--output", str(tmp_path / "o2.npz"), "--resize", "256"],
-        capture_output=True, text=True,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr[-2000:]
-    with np.load(tmp_path / "o2.npz") as z:
-        assert len(z["keypoints0"]) == n0  # the identity scores: row matches, the columns mutual (kept once)
     r = subprocess.run(
         [*cli, "refine", str(a), str(b), str(tmp_path / "bad.npz"), "--output", str(tmp_path / "x.npz")], capture_output=True, text=True
     )
