@@ -205,6 +205,18 @@ def main_variants(a) -> int:
     from inference import _inputs
 
     w = Path(a.weights) if a.weights else SHARED / "reference" / "weights.npz"
+    meta = {
+        "benchmark": "profile_variants",
+        "weights": str(w),
+        "repeats": a.repeats,
+        "cost_only": a.cost_only,
+        "device": str(jax.devices()[0]),
+        "jax": jax.__version__,
+        "machine": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "cpus_used": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
     results = []
     print(
         f"{'variant':>9} {'case':>8} {'inter GFLOP':>11} {'inter ms':>9} {'whole GFLOP':>11} {'whole ms':>9} {'peak MB':>8} {'matches':>7}"
@@ -222,23 +234,22 @@ def main_variants(a) -> int:
             ms = [f"{x:9.1f}" if x is not None else f"{'-':>9}" for x in (i["ms"], wh["ms"])]
             cost = f"{i['flops'] / 1e9:11.2f} {ms[0]} {wh['flops'] / 1e9:11.2f} {ms[1]}"
             print(f"{name:>9} {case:>8} {cost} {peak:8.0f} {r['matches'] if r['matches'] is not None else '-':>7}", flush=True)
-    meta = {
-        "benchmark": "profile_variants",
-        "weights": str(w),
-        "repeats": a.repeats,
-        "cost_only": a.cost_only,
-        "device": str(jax.devices()[0]),
-        "jax": jax.__version__,
-        "machine": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "cpus_used": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-    }
-    out = Path(a.output or REPO / "benchmarks" / "results" / f"profile_variants_{jax.devices()[0].platform}.json")
+            _write_variants(a, meta, results)  # after every case: a long run keeps what it measured
+    _write_variants(a, meta, results)
+    print(f"wrote {_variants_path(a)}")
+    return 0
+
+
+def _variants_path(a) -> Path:
+    import jax
+
+    return Path(a.output or REPO / "benchmarks" / "results" / f"profile_variants_{jax.devices()[0].platform}.json")
+
+
+def _write_variants(a, meta, results) -> None:
+    out = _variants_path(a)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"meta": meta, "results": results}, indent=2))
-    print(f"wrote {out}")
-    return 0
 
 
 def refinement_canvas(cfg, scale):
