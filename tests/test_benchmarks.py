@@ -38,6 +38,27 @@ def test_inference_profile_script_reports_every_stage(tmp_path):
     assert r["stages"]["whole"]["flops"] >= r["stages"]["backbone"]["flops"]
 
 
+@pytest.mark.slow
+def test_inference_profile_costs_an_interaction_variant(tmp_path):
+    """--variants: the LoFTR interaction in the outdoor config, the official weights wherever its
+    parameters have their names (backbone and refinement, not its layers), compiled only."""
+    require(REFERENCE / "weights.npz")
+    mod = _load("profile_inference")
+    out = tmp_path / "v.json"
+    args = ["--variants", "loftr", "--cases", "64x96", "--cost-only", "loftr@64x96", "--output", str(out)]
+    assert mod.main(args) == 0
+    (r,) = json.loads(out.read_text())["results"]
+    assert r["variant"] == "loftr" and r["matches"] is None
+    for st in ("interaction", "whole"):
+        s = r["stages"][st]
+        assert s["flops"] > 0 and s["peak_bytes"] > 0 and s["ms"] is None
+    model, shared = mod.variant_model("loftr", REFERENCE / "weights.npz")
+    from flax import nnx
+
+    n = len(nnx.to_flat_state(nnx.state(model)))
+    assert r["official_leaves"] == shared and 0 < shared < n  # the 8 LoFTR layers keep their random init
+
+
 def test_plot_training_joins_stages_and_dev_checkpoints(tmp_path):
     """benchmarks/plot_training.py: two stages one after the other (steps continue), a resumed
     step's last record kept, validations and paper_effect.py checkpoint points drawn; a log with

@@ -53,26 +53,33 @@ def gather_windows(f2, cells, w8: int):
     return win.reshape(cells.shape[0], WINDOW * WINDOW, f2.shape[-1])
 
 
-def sample_windows(f2, centres):
-    """5x5 windows of f2 [H2, W2, C] at fractional centres [K, 2] (x, y) in 1/2-resolution pixels,
-    bilinearly interpolated (zero outside the map, as `gather_windows`' padding) -> [K, 25, C].
-    At integer centres (4 * cell) the result is `gather_windows`' exactly (weights 1 and 0);
-    differentiable with respect to the centres."""
-    h, w, c = f2.shape
-    off = jnp.arange(WINDOW, dtype=jnp.float32) - WINDOW // 2
-    xs = centres[:, 0, None, None] + off[None, None, :]  # [K, 1, 5]
-    ys = centres[:, 1, None, None] + off[None, :, None]  # [K, 5, 1]
+def bilinear(grid, xs, ys):
+    """Bilinear samples of grid [h, w, C] at (xs, ys) (any equal shapes, cell-index coordinates:
+    cell (i, j) at x = j, y = i), zero outside the grid -> [..., C]. At integer positions the
+    result is the cell's value exactly (weights 1 and 0); differentiable in the positions."""
+    h, w, c = grid.shape
     x0, y0 = jnp.floor(xs), jnp.floor(ys)
-    flat = f2.reshape(h * w, c)
+    flat = grid.reshape(h * w, c)
     out = 0.0
     for dy in (0, 1):
         for dx in (0, 1):
             cx, cy = x0 + dx, y0 + dy
-            wgt = (1.0 - jnp.abs(xs - cx)) * (1.0 - jnp.abs(ys - cy))  # [K, 5, 5]
+            wgt = (1.0 - jnp.abs(xs - cx)) * (1.0 - jnp.abs(ys - cy))
             inside = (cx >= 0) & (cx <= w - 1) & (cy >= 0) & (cy <= h - 1)
             idx = (jnp.clip(cy, 0, h - 1) * w + jnp.clip(cx, 0, w - 1)).astype(jnp.int32)
             out = out + jnp.where(inside, wgt, 0.0)[..., None] * flat[idx]
-    return out.reshape(centres.shape[0], WINDOW * WINDOW, c)
+    return out
+
+
+def sample_windows(f2, centres):
+    """5x5 windows of f2 [H2, W2, C] at fractional centres [K, 2] (x, y) in 1/2-resolution pixels,
+    bilinearly interpolated (zero outside the map, as `gather_windows`' padding) -> [K, 25, C].
+    At integer centres (4 * cell) the result is `gather_windows`' exactly; differentiable with
+    respect to the centres."""
+    off = jnp.arange(WINDOW, dtype=jnp.float32) - WINDOW // 2
+    xs = jnp.broadcast_to(centres[:, 0, None, None] + off[None, None, :], (centres.shape[0], WINDOW, WINDOW))
+    ys = jnp.broadcast_to(centres[:, 1, None, None] + off[None, :, None], (centres.shape[0], WINDOW, WINDOW))
+    return bilinear(f2, xs, ys).reshape(centres.shape[0], WINDOW * WINDOW, f2.shape[-1])
 
 
 def resample_matrix(nw, canvas: int):

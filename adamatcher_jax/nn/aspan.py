@@ -26,19 +26,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .quadtree import NEG
-
-
-def masked_pool(x, m, f: int):
-    """f x f average of the valid tokens. x [h, w, ...], m [h, w] bool -> ([h/f, w/f, ...], mask)."""
-    if f == 1:
-        return x, m
-    h, w = m.shape
-    mf = m.astype(x.dtype).reshape(h // f, f, w // f, f)
-    extra = (None,) * (x.ndim - 2)
-    count = mf.sum((1, 3))
-    total = (x.reshape(h // f, f, w // f, f, *x.shape[2:]) * mf[(...,) + extra]).sum((1, 3))
-    return total / jnp.maximum(count, 1.0)[(...,) + extra], count > 0
+from ..matching.refinement import bilinear
+from .quadtree import NEG, masked_pool
 
 
 def _softmax_attend(q, k, v, kmask):
@@ -53,21 +42,11 @@ def bilinear_sample(grid, m, pts):
     """grid [h, w, C], m [h, w] bool, pts [N, 2] (x, y) in cell indices -> (values [N, C] with
     zeros outside, valid [N]: the nearest cell is inside the grid and valid)."""
     h, w = m.shape
-    flat = grid.reshape(h * w, -1)
     x, y = pts[:, 0], pts[:, 1]
-    x0, y0 = jnp.floor(x), jnp.floor(y)
-    out = 0.0
-    for dy in (0, 1):
-        for dx in (0, 1):
-            cx, cy = x0 + dx, y0 + dy
-            wgt = (1.0 - jnp.abs(x - cx)) * (1.0 - jnp.abs(y - cy))
-            inside = (cx >= 0) & (cx <= w - 1) & (cy >= 0) & (cy <= h - 1)
-            i = (jnp.clip(cy, 0, h - 1) * w + jnp.clip(cx, 0, w - 1)).astype(jnp.int32)
-            out = out + jnp.where(inside, wgt, 0.0)[:, None] * flat[i]
     nx, ny = jnp.round(x), jnp.round(y)
     inside = (nx >= 0) & (nx <= w - 1) & (ny >= 0) & (ny <= h - 1)
     near = (jnp.clip(ny, 0, h - 1) * w + jnp.clip(nx, 0, w - 1)).astype(jnp.int32)
-    return out, inside & m.reshape(-1)[near]
+    return bilinear(grid, x, y), inside & m.reshape(-1)[near]
 
 
 def span_points(flow, log_var, q_hw, *, samples: int, radius: float, group: int):

@@ -23,14 +23,16 @@ from jax import lax
 NEG = -1e30  # logit of a masked key (finite: a query with no valid key gets a uniform, not NaN, row)
 
 
-def masked_pool2(x, m):
-    """2x2 average of the valid tokens. x [h, w, ...], m [h, w] bool -> ([h/2, w/2, ...], mask)."""
+def masked_pool(x, m, f: int = 2):
+    """f x f average of the valid tokens. x [h, w, ...], m [h, w] bool -> ([h/f, w/f, ...], mask):
+    a pooled token is valid when any of its children is."""
+    if f == 1:
+        return x, m
     h, w = m.shape
-    mf = m.astype(x.dtype).reshape(h // 2, 2, w // 2, 2)
-    xs = x.reshape(h // 2, 2, w // 2, 2, *x.shape[2:])
+    mf = m.astype(x.dtype).reshape(h // f, f, w // f, f)
     extra = (None,) * (x.ndim - 2)
     count = mf.sum((1, 3))
-    total = (xs * mf[(...,) + extra]).sum((1, 3))
+    total = (x.reshape(h // f, f, w // f, f, *x.shape[2:]) * mf[(...,) + extra]).sum((1, 3))
     return total / jnp.maximum(count, 1.0)[(...,) + extra], count > 0
 
 
@@ -49,7 +51,7 @@ def pyramid(x, m, levels: int):
     """[(x, m)] finest first: x [h, w, H, D] pooled 2x2 per level."""
     out = [(x, m)]
     for _ in range(levels - 1):
-        out.append(masked_pool2(*out[-1]))
+        out.append(masked_pool(*out[-1]))
     return out
 
 
