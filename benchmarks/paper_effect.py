@@ -195,14 +195,14 @@ def _training(runs: dict, path: Path, *, per_hour: bool = False, terms: tuple[st
         if tr:
             s = np.array([x_of(r["step"]) for r in tr])
             y = np.array([sum(r.get(t, np.nan) for t in terms) if terms else r["loss"] for r in tr])
-            k = min(20, len(y))
+            k = min(20, max(1, len(y) // 5))  # short runs: a shorter window keeps their start
             loss[name] = (s[k - 1 :], np.convolve(y, np.ones(k) / k, mode="valid"))
         if vr:
             val[name] = ([x_of(r["step"]) for r in vr], [r["val"].get("precision@3px", np.nan) for r in vr])
     xlabel = "training compute hours" if per_hour else "step"
     what = " + ".join(terms) if terms else "training loss"
     if loss:
-        panels = [line_plot(loss, xlabel=xlabel, ylabel=f"{what} (mean of 20 logs)", title="training")]
+        panels = [line_plot(loss, xlabel=xlabel, ylabel=f"{what} (running mean)", title="training")]
         if val:
             panels.append(line_plot(val, xlabel=xlabel, ylabel="val precision@3px", title="validation", ylim=(0, 1)))
         save_rgb(path, np.concatenate(panels, 1))

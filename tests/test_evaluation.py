@@ -131,3 +131,22 @@ def test_megadepth_and_scannet_readers(tmp_path):
     (q,) = P.scannet_test(tmp_path / "test.npz", tmp_path / "intrinsics.npz", tmp_path)
     assert q.id == "scene0707_00/15-45" and q.T_0to1.shape == (4, 4)
     np.testing.assert_array_equal(q.K0, K)
+
+
+def test_weights_digest_of_a_file_and_of_a_checkpoint(tmp_path):
+    """Evaluation settings name their weights by digest: a file's bytes, or (RUN@STEP, a run
+    directory) the loaded model's arrays, so `eval --weights RUN@STEP` works and changes with them."""
+    import hashlib
+
+    from flax import nnx
+
+    from adamatcher_jax import AdaMatcher, tiny
+    from adamatcher_jax.evaluation.runner import weights_digest
+
+    f = tmp_path / "w.npz"
+    f.write_bytes(b"weights")
+    assert weights_digest(f, None) == hashlib.sha256(b"weights").hexdigest()[:16]
+    a, b = AdaMatcher(tiny(), rngs=nnx.Rngs(0)), AdaMatcher(tiny(), rngs=nnx.Rngs(1))
+    run = tmp_path / "run@5"  # not a file
+    assert weights_digest(run, a) == weights_digest(run, AdaMatcher(tiny(), rngs=nnx.Rngs(0)))
+    assert weights_digest(run, a) != weights_digest(run, b)

@@ -22,6 +22,21 @@ from . import metrics
 from .reports import describe
 
 
+def weights_digest(weights, model) -> str:
+    """First 16 hex digits of the SHA-256 of a weights file, or of the model's arrays when the
+    weights are a train.py checkpoint (RUN@STEP, a run directory) rather than a file."""
+    p = Path(weights)
+    if p.is_file():
+        return hashlib.sha256(p.read_bytes()).hexdigest()[:16]
+    from flax import nnx
+
+    h = hashlib.sha256()
+    for path, var in nnx.to_flat_state(nnx.state(model)):
+        h.update("/".join(map(str, path)).encode())
+        h.update(np.ascontiguousarray(np.asarray(var.get_value())).tobytes())
+    return h.hexdigest()[:16]
+
+
 class SIFTMatcher:
     """OpenCV SIFT + ratio test, the classical baseline (shared/data/BASELINES.md settings)."""
 
@@ -84,7 +99,7 @@ class AdaMatcherMatcher:
 
     @property
     def settings(self):
-        digest = hashlib.sha256(Path(self.weights).read_bytes()).hexdigest()[:16]
+        digest = weights_digest(self.weights, self.matcher.model)
         return {
             "matcher": "adamatcher-jax",
             "weights": Path(self.weights).name,
@@ -114,7 +129,7 @@ class RefinedMatcher:
 
     @property
     def settings(self):
-        digest = hashlib.sha256(Path(self.weights).read_bytes()).hexdigest()[:16]
+        digest = weights_digest(self.weights, self.refiner.model)
         ada = {"weights": Path(self.weights).name, "weights_sha256": digest, "resize": self.resize, "square": self.square}
         return {**self.base.settings, "refined_by": {"matcher": "adamatcher-jax", **ada, "scale_from": self.scale_from}}
 
