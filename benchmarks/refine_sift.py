@@ -7,8 +7,10 @@ Sets: the shared/data homography pairs (acc@1/3/5 px, MMA, also per pair type), 
 pairs (AUC@5/10/20), and synthetic homography pairs of held-out photos (`ScaleBinnedPairs`, the
 paper-effect set: the distribution the synthetic-trained refinement was trained on) by scale bin.
 Both methods read the same SIFT matches (8000 features, ratio 0.8, 1024 kept); Ada moves one
-keypoint of each match (`refiner.Refiner`). Times per pair: SIFT matching, refinement (the model
-call and its image preparation) and RANSAC. Prints the tables and writes
+keypoint of each match (`refiner.Refiner`). Median times per pair: SIFT matching, refinement
+(the model call; with image preparation and compilations of new slot counts as
+`refinement_total`) and RANSAC. Predictions are cached per set (eval/refine_sift/); --overwrite
+recomputes them. Prints the tables and writes
 benchmarks/results/refine_sift.json.
 """
 
@@ -36,13 +38,16 @@ P_KEYS = ["auc@5", "auc@10", "auc@20", "mean_matches"]
 
 
 def _times(summary) -> dict:
+    """Median seconds per pair: matching, refinement (the model call; `refinement_total` adds the
+    image preparation and the compilations of new slot counts) and RANSAC."""
     rows = summary["per_pair"]
-    out = {"ransac": float(np.mean([r.get("ransac_seconds", np.nan) for r in rows]))}
+    out = {"ransac": float(np.median([r.get("ransac_seconds", np.nan) for r in rows]))}
     if rows and "split" in rows[0]:
-        out["matching"] = float(np.mean([r["split"]["matching"] for r in rows]))
-        out["refinement"] = float(np.mean([r["split"]["refinement"] for r in rows]))
+        out["matching"] = float(np.median([r["split"]["matching"] for r in rows]))
+        out["refinement"] = float(np.median([r["split"]["refine_model"] for r in rows]))
+        out["refinement_total"] = float(np.median([r["split"]["refinement"] for r in rows]))
     else:
-        out["matching"] = float(np.mean([r["seconds"] for r in rows]))
+        out["matching"] = float(np.median([r["seconds"] for r in rows]))
     return out
 
 
@@ -95,6 +100,7 @@ def main() -> int:
     ap.add_argument("--synthetic-per-bin", type=int, default=8, help="0: no synthetic set")
     ap.add_argument("--photos", default=str(SHARED / "data" / "homography"), help="held-out photos of the synthetic set")
     ap.add_argument("--limit", type=int, default=None, help="the first N pairs of each set (quick runs)")
+    ap.add_argument("--overwrite", action="store_true", help="recompute cached predictions (default: reuse those of the same settings)")
     ap.add_argument("--out", default=str(REPO / "eval" / "refine_sift"))
     ap.add_argument("--output", default=str(REPO / "benchmarks" / "results" / "refine_sift.json"))
     a = ap.parse_args()
@@ -114,14 +120,14 @@ def main() -> int:
         t = time.time()
         resize = min(256, a.resize) if name == "synthetic" else a.resize
         ada.resize = resize
-        base = P.evaluate(pairs, sift, out / f"{name}_sift", benchmark=name, overwrite=True, progress=False)
-        ref = P.evaluate(pairs, ada, out / f"{name}_sift_ada", benchmark=name, overwrite=True, progress=False)
+        base = P.evaluate(pairs, sift, out / f"{name}_sift", benchmark=name, overwrite=a.overwrite, progress=False)
+        ref = P.evaluate(pairs, ada, out / f"{name}_sift_ada", benchmark=name, overwrite=a.overwrite, progress=False)
         keys = P_KEYS if name == "strecha" else H_KEYS
         results[name] = {
             "pairs": len(pairs),
             "resize": resize,
-            "sift": {k: base.get(k) for k in keys} | {"times": _times(base)},
-            "sift_ada": {k: ref.get(k) for k in keys} | {"times": _times(ref)},
+            "sift": {k: base["metrics"].get(k) for k in keys} | {"times": _times(base)},
+            "sift_ada": {k: ref["metrics"].get(k) for k in keys} | {"times": _times(ref)},
         }
         if name != "strecha":
             results[name]["by_type"] = {"sift": _by_type(base, pairs), "sift_ada": _by_type(ref, pairs)}
