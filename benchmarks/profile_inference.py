@@ -18,7 +18,9 @@ outdoor config with the official weights wherever its parameters have their name
 rest random; the cost does not depend on the values, the match count and the refinement canvas do
 a little): cost-model GFLOPs and ms of the interaction module and of the whole forward pass, and
 XLA's buffer assignment of the whole forward (arguments + outputs + temporaries: the peak memory
-of the program). Writes benchmarks/results/profile_variants_<device>.json.
+of the program); with --preset, random weights of that preset instead (quick runs);
+--cost-only VARIANT@CASE compiles without timing. Writes
+benchmarks/results/profile_variants_<device>.json (after every case).
 """
 
 from __future__ import annotations
@@ -222,10 +224,19 @@ def main_variants(a) -> int:
         f"{'variant':>9} {'case':>8} {'inter GFLOP':>11} {'inter ms':>9} {'whole GFLOP':>11} {'whole ms':>9} {'peak MB':>8} {'matches':>7}"
     )
     for name in a.variants.split(","):
-        model, shared = variant_model(name, w)
+        if a.preset:  # random weights of a preset (quick runs): the cost does not depend on the values
+            import dataclasses
+
+            from adamatcher_jax.config import PRESETS
+            from adamatcher_jax.nn.model import AdaMatcher
+
+            model, shared = AdaMatcher(dataclasses.replace(PRESETS[a.preset](), **VARIANTS[name])), 0
+            model.eval()
+        else:
+            model, shared = variant_model(name, w)
         for case in a.cases.split(","):
             im0, im1, kw = _case_inputs(case, _inputs)
-            r = {"variant": name, "case": case, "hw0": list(im0.shape[:2]), "official_leaves": shared}
+            r = {"variant": name, "case": case, "hw0": list(im0.shape[:2]), "official_leaves": shared, "preset": a.preset}
             timed = f"{name}@{case}" not in (a.cost_only or "").split(",")
             r.update(profile_variant(model, im0, im1, kw.get("mask0"), kw.get("mask1"), a.repeats, timed))
             results.append(r)
