@@ -1,4 +1,6 @@
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -20,9 +22,16 @@ def xla_flags(devices: int = 1) -> str:
 
 
 os.environ.setdefault("XLA_FLAGS", xla_flags(1))
-# Persistent compilation cache: training steps take ~1 min to compile on 2 CPU cores; the tests
-# (and the subprocesses they start) compile the same step several times.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax"))
+# Compilation cache of the test run: training steps take ~1 min to compile on 2 CPU cores, and the
+# tests (their two xdist workers and the subprocesses they start) compile the same programs several
+# times. One fresh temporary folder per run, made by the first process that loads this file (the
+# xdist controller) and inherited through the environment by the workers and subprocesses: every
+# run starts cold, as CI's fresh clone does, so local timings are CI's, and nothing stale is read.
+CACHE_ENV = "ADAMATCHER_TEST_JAX_CACHE"
+_OWN_CACHE = CACHE_ENV not in os.environ
+if _OWN_CACHE:
+    os.environ[CACHE_ENV] = tempfile.mkdtemp(prefix="adamatcher-jax-test-cache-")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ[CACHE_ENV])
 # every executable, also the many small ones of eager model initialisation (~10 s per fresh process)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
@@ -59,6 +68,11 @@ def require(path: Path):
             pytest.fail(f"{msg}; {STRICT_ENV} is set", pytrace=False)
         pytest.skip(msg)
     return path
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE and not hasattr(config, "workerinput"):  # the process that made the folder removes it
+        shutil.rmtree(os.environ[CACHE_ENV], ignore_errors=True)
 
 
 def pytest_report_header(config):

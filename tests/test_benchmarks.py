@@ -275,3 +275,31 @@ def test_refine_sift_benchmark_reports_both_methods_on_every_set(tmp_path):
         key, top = ("auc@10", 100.0) if name == "strecha" else ("acc@3px", 1.0)  # pose AUC in percent
         assert 0.0 <= r["sift"][key] <= top and 0.0 <= r["sift_ada"][key] <= top
     assert "sift_ada" in res["homography"]["by_type"]
+
+
+def test_gpu_check_cpu_quick_path(tmp_path, monkeypatch):
+    """benchmarks/gpu_check.py --platform cpu --quick: every section runs and reports (the tiny fixture
+    pair's parity at float32 precision, the tiny forward with its largest batch in the budget, one
+    training step); the JSON and the Markdown table are written."""
+    require(REFERENCE / "pair_tiny_full_128x160.npz")
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    mod = _load("gpu_check")
+    assert mod.main(["--platform", "cpu", "--quick", "--out", str(tmp_path)]) == 0
+    res = json.loads((tmp_path / "gpu_check_cpu.json").read_text())
+    s = res["sections"]
+    assert set(s) == {"device", "parity", "forward", "train"} and not res["skipped"], res["skipped"]
+    assert s["device"]["backend"] == "cpu" and s["device"]["jax"]
+    rows = {r["precision"]: r for r in s["parity"]["pairs"]}
+    assert set(rows) == {"highest"} and s["parity"]["float32_within_tolerance"]
+    hi = rows["highest"]
+    assert hi["within_tolerance"] and hi["missing_official_matches"] == 0 and hi["matches"] >= hi["official_matches"] - 5
+    assert 0 < hi["feature_rel_err"] < mod.FEAT_RTOL and hi["keypoint_abs_err_px"] < mod.KPT_ATOL
+    (f,) = s["forward"]["cases"]
+    assert f["hw"] == [128, 160] and f["ms_batch1"] > 0 and 1 <= f["largest_batch"] <= 2 and f["memory_largest_gib"] > 0
+    (t,) = s["train"]["cases"]
+    assert t["batch"] == 1 and t["ms_per_step"] > 0 and t["loss_finite"] and t["compile_s"] > 0
+    md = (tmp_path / "gpu_check_cpu.md").read_text()
+    assert "| tiny_full_128x160 | highest |" in md and "| forward |" in md and "| train step |" in md
+    # the batch search: linear in the batch from the memory of batches 1 and 2
+    assert mod.largest_batch(10, 14, 30) == 6 and mod.largest_batch(10, 14, 30, max_batch=4) == 4
+    assert mod.largest_batch(10, 14, 5) == 1  # not even batch 1 fits: 1, reported with its memory

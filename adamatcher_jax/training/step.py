@@ -5,9 +5,22 @@
   gradients, metrics and BatchNorm statistics are averaged over that axis, so BatchNorm uses
   global-batch statistics (the official SyncBatchNorm). `compiled_step` builds either.
 
-The optimizer is the official recipe (spec section 14): AdamW (0.9, 0.999, eps 1e-8), weight
-decay on all parameters, linear warm-up from `warmup_ratio * lr`, multi-step decay, global-norm
-clipping; gradient accumulation via `optax.MultiSteps`.
+The optimizer (spec section 14): AdamW (0.9, 0.999, eps 1e-8) with decoupled weight decay on all
+parameters, linear warm-up from `warmup_ratio * lr`, multi-step decay, global-norm clipping;
+gradient accumulation via `optax.MultiSteps`. Two recipes (`OptimConfig.recipe`):
+
+* "official": the released training loop step for step (LoFTR's Lightning module, which
+  AdaMatcher inherits, under PyTorch Lightning 1.3 and torch.optim.AdamW):
+  - warm-up lr_k = base + k / W * (lr - base) for the steps k = 0 .. W-1 (base = warmup_ratio *
+    lr), set by the module's `optimizer_step`; nothing resets it afterwards, so from step W on
+    the lr stays at the *last warm-up value* base + (W-1) / W * (lr - base) until a milestone;
+  - MultiStepLR stepped per epoch: milestone m (in epochs, `milestones`) multiplies the lr by
+    gamma from step m * steps_per_epoch on; a milestone inside the warm-up is overwritten by the
+    warm-up, as in the original;
+  - gradients clipped as torch's `clip_grad_norm_` / Lightning's norm clipping compute it:
+    g * min(1, clip_norm / (||g||_2 + 1e-6)), the norm over all parameters.
+* "plain" (the default of the other configs): the same optimizer with optax's own pieces: the
+  warm-up reaches lr at step W, `milestones` are steps, `optax.clip_by_global_norm` (no 1e-6).
 """
 
 from __future__ import annotations
@@ -43,10 +56,27 @@ class OptimConfig:
     # parameter path prefixes to train, e.g. ("fine_module",); empty: all. The rest is frozen and
     # runs as at inference (BatchNorm on its running statistics); `make_train_step(trainable=...)`
     trainable: tuple[str, ...] = ()
+    # "plain" or "official" (the released training loop exactly: module docstring); with
+    # "official", `milestones` are epochs of `steps_per_epoch` optimizer steps
+    recipe: str = "plain"
+    steps_per_epoch: int = 0
+
+    def __post_init__(self):
+        if self.recipe not in RECIPES:
+            raise ValueError(f"optim.recipe must be one of {', '.join(RECIPES)}, got {self.recipe!r}")
+        if self.recipe == "official" and self.milestones and self.steps_per_epoch < 1:
+            raise ValueError("optim.recipe 'official' counts milestones in epochs: set optim.steps_per_epoch (optimizer steps per epoch)")
+        if self.warmup_steps < 0 or self.steps_per_epoch < 0:
+            raise ValueError(f"optim.warmup_steps and optim.steps_per_epoch must be >= 0, got {self.warmup_steps}, {self.steps_per_epoch}")
+
+
+RECIPES = ("plain", "official")
 
 
 def learning_rate(cfg: OptimConfig):
-    """Linear warm-up from warmup_ratio * lr over warmup_steps, then multi-step decay."""
+    """The lr of optimizer step k (k = 0 for the first update), as a function of k."""
+    if cfg.recipe == "official":
+        return _official_learning_rate(cfg)
     warm = optax.linear_schedule(cfg.lr * cfg.warmup_ratio, cfg.lr, max(cfg.warmup_steps, 1))
     decay = optax.piecewise_constant_schedule(cfg.lr, {int(m): cfg.gamma for m in cfg.milestones})
 
@@ -56,9 +86,38 @@ def learning_rate(cfg: OptimConfig):
     return schedule
 
 
+def _official_learning_rate(cfg: OptimConfig):
+    """Lightning's per-step warm-up over torch's per-epoch MultiStepLR (module docstring)."""
+    W, base = cfg.warmup_steps, cfg.lr * cfg.warmup_ratio
+    # a milestone multiplies the lr the optimizer holds when its epoch ends; inside the warm-up the
+    # next warm-up step overwrites it
+    bounds = sorted(int(m) * cfg.steps_per_epoch for m in cfg.milestones if int(m) * cfg.steps_per_epoch >= W)
+
+    def schedule(step):
+        k = jnp.asarray(step)
+        held = base + jnp.minimum(k, W - 1) / W * abs(cfg.lr - base) if W > 0 else jnp.float32(cfg.lr)
+        n = sum((k >= b).astype(jnp.int32) for b in bounds) if bounds else 0
+        return held * jnp.float32(cfg.gamma) ** n
+
+    return schedule
+
+
+def torch_clip_by_global_norm(max_norm: float, eps: float = 1e-6) -> optax.GradientTransformation:
+    """Gradient clipping as torch.nn.utils.clip_grad_norm_ (and Lightning 1.3's norm clipping):
+    every gradient times min(1, max_norm / (global L2 norm + eps))."""
+
+    def update(updates, state, params=None):
+        del params
+        coef = jnp.minimum(max_norm / (_norm(updates) + eps), 1.0)
+        return jax.tree.map(lambda g: (g * coef).astype(g.dtype), updates), state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
+
+
 def make_optimizer(cfg: OptimConfig) -> optax.GradientTransformation:
+    clip = torch_clip_by_global_norm(cfg.clip_norm) if cfg.recipe == "official" else optax.clip_by_global_norm(cfg.clip_norm)
     tx = optax.chain(
-        optax.clip_by_global_norm(cfg.clip_norm),
+        clip,
         optax.adamw(learning_rate(cfg), b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay),
     )
     if cfg.accumulate > 1:
