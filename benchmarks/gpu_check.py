@@ -379,7 +379,8 @@ def markdown(data: dict) -> str:
             )
         pt = s["parity"].get("pytest")
         if pt:
-            lines += ["", f"tests/test_parity.py on the device: {pt.get('tests', '?')} tests, {pt.get('failures', '?')} failed ({pt['seconds']:.0f} s)"]
+            n, bad = pt.get("tests", "?"), pt.get("failures", "?")
+            lines += ["", f"tests/test_parity.py on the device: {n} tests, {bad} failed ({pt['seconds']:.0f} s)"]
         lines.append("")
     if s.get("forward"):
         lines += [
@@ -420,7 +421,8 @@ def main(argv=None) -> int:
     try:
         jax.devices()
     except RuntimeError as e:
-        raise SystemExit(f"error: no {plat} device for JAX ({str(e).splitlines()[0]}); install a CUDA build of jax, or --platform cpu") from None
+        why = str(e).splitlines()[0]
+        raise SystemExit(f"error: no {plat} device for JAX ({why}); install a CUDA build of jax, or --platform cpu") from None
     if not (SHARED / "reference" / "weights.npz").exists():
         raise SystemExit(f"error: {SHARED / 'reference'} has no weights.npz (parity fixtures; ADAMATCHER_SHARED names another folder)")
     repeats = a.repeats or (2 if a.quick else 10)
@@ -438,7 +440,7 @@ def main(argv=None) -> int:
     if "device" in sections:
         rep.put("device", device_section())
         d = rep.data["sections"]["device"]
-        print(f"[device] {d['device_kind']} x{len(d['devices'])} ({d['backend']}), jax {d['jax']}, memory {d['memory_gib']} GiB", flush=True)
+        print(f"[device] {d['device_kind']} x{len(d['devices'])} ({d['backend']}), jax {d['jax']}, {d['memory_gib']} GiB", flush=True)
     if "parity" in sections and not late("parity"):
         pairs = PAIRS[:1] if a.quick else PAIRS
         rows = []
