@@ -3,18 +3,21 @@
 
 Re-running with the same --out resumes from the newest readable checkpoint (model, optimizer, step
 and the data stream exactly). The resolved config is written next to every checkpoint. Exit codes:
-0 done, 2 bad config / input / data or non-finite training, 74 a checkpoint could not be written,
+0 done, 2 bad config / input / data or non-finite training, 74 a file of the run could not be written
+(a full disk: one line on stderr; what the storage libraries print as they fail goes to
+RUN/write_errors.log or RUN/orbax_errors.log),
 75 stopped by SIGTERM / SIGINT after writing a checkpoint (re-run to resume).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 
 EXIT_PREEMPTED = 75  # SIGTERM / SIGINT: a checkpoint of the current step was written; re-run to resume (sysexits EX_TEMPFAIL)
-EXIT_WRITE_FAILED = 74  # a checkpoint could not be written (disk full, ...); the message names the newest intact one (EX_IOERR)
+EXIT_WRITE_FAILED = 74  # a checkpoint or log could not be written (disk full, ...); the message names the newest intact one (EX_IOERR)
 
 
 def main(argv=None) -> int:
@@ -36,7 +39,7 @@ def main(argv=None) -> int:
     mp.add_argument("--process-id", type=int, help="index of this process in [0, num-processes)")
     args = ap.parse_args(argv)
     from adamatcher_jax.training import distributed
-    from adamatcher_jax.training.checkpoint import CheckpointWriteError, TrainCheckpointError
+    from adamatcher_jax.training.checkpoint import RunWriteError, StderrDiversion, TrainCheckpointError
     from adamatcher_jax.training.loop import NonFiniteError, Preempted, train
     from adamatcher_jax.training.run_config import load_config
 
@@ -47,16 +50,26 @@ def main(argv=None) -> int:
         if args.print_config:
             print(json.dumps(cfg.to_dict(), indent=2, sort_keys=True))
             return 0
-        summary = train(cfg, args.out, progress=not args.no_progress, stop_after=args.stop_after, resume_step=args.resume_step)
+        summary = train(
+            cfg,
+            args.out,
+            progress=not args.no_progress,
+            stop_after=args.stop_after,
+            resume_step=args.resume_step,
+            divert_on_write_failure=True,
+        )
     except Preempted as e:
         print(f"\nstopped by {e}", file=sys.stderr)
         return EXIT_PREEMPTED
-    except CheckpointWriteError as e:
-        print(f"\nerror: {e}", file=sys.stderr)
-        sys.stdout.flush()
-        sys.stderr.flush()
+    except RunWriteError as e:
+        err = StderrDiversion.stream()
+        bar_open = not args.no_progress and err.isatty()  # end the progress bar's line first
+        print(("\n" if bar_open else "") + f"error: {e}", file=err)
         import os
 
+        for f in (sys.stdout, err):
+            with contextlib.suppress(Exception):
+                f.flush()
         os._exit(EXIT_WRITE_FAILED)  # skip interpreter teardown: orbax's leftover threads would print tracebacks there
     except NonFiniteError as e:
         print(f"\nerror: {e}", file=sys.stderr)

@@ -12,6 +12,7 @@ Accepted files: `.npz` of arrays keyed by the official names (the format of
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -262,8 +263,21 @@ def run_checkpoint(path) -> tuple[str | None, int | None]:
 
 def save_npz(model: AdaMatcher, path: str | os.PathLike, *, with_config: bool = True) -> None:
     """Write our parameters in the official naming as .npz (float32), with the model config
-    (JSON, key `__adamatcher_config__`) unless with_config=False (e.g. for official tooling)."""
+    (JSON, key `__adamatcher_config__`) unless with_config=False (e.g. for official tooling).
+    Atomic: written to a temporary file next to `path`, then renamed; a failed write (a full
+    disk) leaves any previous file in place and no partial one."""
     arrays = export_official(model)
     if with_config:
         arrays[CONFIG_KEY] = np.array(model.cfg.to_json())
-    np.savez(path, **arrays)
+    path = os.fspath(path)
+    if not path.endswith(".npz"):
+        path += ".npz"  # as np.savez names it
+    tmp = f"{path}.tmp{os.getpid()}"
+    try:
+        with open(tmp, "wb") as f:  # a file object: np.savez would append .npz to a name
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise

@@ -2,10 +2,13 @@
 write, SIGTERM, non-finite steps; an evaluation past a bad pair. Each resumable case ends equal to
 an uninterrupted run."""
 
+import contextlib
 import json
 import os
 import shutil
 import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import jax
@@ -221,3 +224,41 @@ def test_evaluation_goes_past_a_bad_pair_and_fails_when_every_pair_fails(tmp_pat
     assert [f["id"] for f in s["failed"]] == ["broken"] and "cannot read" in s["failed"][0]["error"] and len(s["per_pair"]) == 2
     with pytest.raises(ValueError, match="every one of the 2 pairs failed; the first: broken"):
         runner.evaluate([bad, bad], runner.SIFTMatcher(), tmp_path / "ev2", benchmark="homography", progress=False)
+
+
+@contextlib.contextmanager
+def _small_disk(where: Path, size: str):
+    """A tmpfs of `size` at `where` (root only; skips where mounting is not allowed)."""
+    where.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)], capture_output=True, text=True)
+    if r.returncode:
+        pytest.skip(f"cannot mount a small tmpfs here ({r.stderr.strip() or r.returncode}): needs root")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], capture_output=True)
+
+
+# where a full disk stops the run: the TensorBoard event file's first bytes (before any step), the
+# second checkpoint (one ~2.3 MB checkpoint fits) and the final model.npz (after checkpoint 2)
+@pytest.mark.parametrize(
+    "size, steps, failed, intact",
+    [
+        ("4k", 2, "cannot write tensorboard in", []),
+        ("3000k", 4, "cannot write checkpoint 4", ["2"]),
+        ("2700k", 2, "cannot write model.npz", ["2"]),
+    ],
+)
+def test_a_full_disk_prints_one_line_and_keeps_the_previous_checkpoint(photos, tmp_path, size, steps, failed, intact):
+    with _small_disk(tmp_path / "disk", size) as disk:
+        run = disk / "run"
+        cmd = [sys.executable, str(REPO / "train.py"), "--config", str(REPO / "configs" / "tiny_smoke.json"), "--out", str(run)]
+        cmd += ["--no-progress", "--set", f'data.images=["{photos}"]', f"train.steps={steps}", "train.tensorboard=auto"]
+        r = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=120)
+        err = r.stderr.splitlines()
+        assert r.returncode == 74, r.stderr[-3000:]
+        assert len(err) == 1 and err[0].startswith("error: ") and failed in err[0], r.stderr[-3000:]
+        assert "No space left on device" in err[0] or "RESOURCE_EXHAUSTED" in err[0]
+        assert ("no checkpoint was written yet" if not intact else f"checkpoint {intact[-1]} is the newest intact one") in err[0]
+        assert sorted(p.name for p in (run / "checkpoints").iterdir()) == intact  # nothing half-written left
+        assert not list(run.glob("model.npz*"))  # no partial weights file either

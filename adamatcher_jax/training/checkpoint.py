@@ -9,10 +9,12 @@ silently reused.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import shutil
 import sys
+import threading
 from pathlib import Path
 
 import jax
@@ -27,9 +29,60 @@ class UnreadableCheckpoint(TrainCheckpointError):
     """The checkpoint's files cannot be read (truncated, corrupt); an older one may still be."""
 
 
-class CheckpointWriteError(OSError):
-    """A checkpoint could not be written (disk full, permissions, ...); the message says what
-    failed, where, and which checkpoint is the newest intact one."""
+class RunWriteError(OSError):
+    """A file of a training run could not be written (disk full, quota, permissions, ...); the
+    one-line message says what failed, where, and which checkpoint is the newest intact one."""
+
+
+class CheckpointWriteError(RunWriteError):
+    """A checkpoint could not be written; half-written files are removed first."""
+
+
+WRITE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EIO})
+
+
+def is_write_failure(e: BaseException) -> bool:
+    """An OSError of the storage itself (full, read-only, no permission, I/O), not of a missing file."""
+    return isinstance(e, OSError) and e.errno in WRITE_ERRNOS
+
+
+class StderrDiversion:
+    """Process-wide, for a command about to exit after a write failure: from `divert(log)` on, file
+    descriptor 2 goes to `log`, so that what storage libraries' worker threads print as they fail
+    one after another (orbax / TensorStore's "Event loop is closed", TensorBoard's writer thread)
+    lands there; `stream()` is then a stream on the terminal's stderr for the one line the command
+    prints. Never used by the library on its own: `train(divert_on_write_failure=True)` (train.py)
+    asks for it."""
+
+    original = None
+    log: Path | None = None
+
+    _lock = threading.Lock()  # a failing worker thread and the main thread may divert at once
+
+    @classmethod
+    def divert(cls, log: Path) -> None:
+        with cls._lock:
+            if cls.original is None:
+                cls._divert(log)
+
+    @classmethod
+    def _divert(cls, log: Path) -> None:
+        with contextlib.suppress(Exception):
+            sys.stderr.flush()
+        saved = os.dup(_TERMINAL_FD[-1] if _TERMINAL_FD else 2)  # inside _stderr_to: the terminal it saved
+        try:
+            log.parent.mkdir(parents=True, exist_ok=True)
+            target = os.open(log, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        except OSError:  # the log cannot be written either (a full disk): nowhere
+            target = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(target, 2)
+        os.close(target)
+        cls.original = os.fdopen(saved, "w", buffering=1)
+        cls.log = log
+
+    @classmethod
+    def stream(cls):
+        return cls.original if cls.original is not None else sys.stderr
 
 
 def short_cause(e: BaseException, limit: int = 200) -> str:
@@ -46,21 +99,28 @@ def short_cause(e: BaseException, limit: int = 200) -> str:
 COMPAT_KEYS = ("model", "optim")  # config sections that must match to resume
 
 
+_TERMINAL_FD: list[int] = []  # what fd 2 was before the innermost _stderr_to block
+
+
 @contextlib.contextmanager
 def _stderr_to(path: Path):
     """Send file descriptor 2 to `path` for the block: orbax / TensorStore report a failed read or
     write with dozens of tracebacks from their worker threads ("Event loop is closed"); the run
-    reports one line and keeps them in this file. Captured text of a block that succeeds is passed on."""
+    reports one line and keeps them in this file. Captured text of a block that succeeds is passed
+    on. A `StderrDiversion` made inside the block outlasts it."""
     sys.stderr.flush()
     saved = os.dup(2)
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "ab") as f:
         os.dup2(f.fileno(), 2)
+        _TERMINAL_FD.append(saved)
         try:
             yield
         finally:
+            _TERMINAL_FD.pop()
             sys.stderr.flush()
-            os.dup2(saved, 2)
+            if StderrDiversion.original is None:
+                os.dup2(saved, 2)
             os.close(saved)
 
 
@@ -76,8 +136,9 @@ def _settle(seconds: float = 1.0) -> None:
 
 
 class Checkpointer:
-    def __init__(self, directory, keep: int = 3):
+    def __init__(self, directory, keep: int = 3, *, divert_on_failure: bool = False):
         self.directory = Path(directory).absolute()
+        self.divert_on_failure = divert_on_failure  # a failed write diverts stderr for good (StderrDiversion)
         self.manager = ocp.CheckpointManager(
             self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False)
         )
@@ -95,17 +156,24 @@ class Checkpointer:
         start = log.stat().st_size if log.exists() else 0
         try:
             with _stderr_to(log):
-                self.manager.save(
-                    int(step),
-                    args=ocp.args.Composite(
-                        state=ocp.args.StandardSave(state), data=ocp.args.JsonSave(data_state), config=ocp.args.JsonSave(config)
-                    ),
-                )
-                self.manager.wait_until_finished()
+                try:
+                    self.manager.save(
+                        int(step),
+                        args=ocp.args.Composite(
+                            state=ocp.args.StandardSave(state), data=ocp.args.JsonSave(data_state), config=ocp.args.JsonSave(config)
+                        ),
+                    )
+                    self.manager.wait_until_finished()
+                except Exception:
+                    if self.divert_on_failure:  # before fd 2 is back on the terminal: its threads are still printing
+                        StderrDiversion.divert(log)
+                    raise
             if jax.process_index() == 0:  # every process saves together; one writes the readable copy
                 (self.directory / str(int(step)) / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True))
         except Exception as e:  # noqa: BLE001 -- orbax / TensorStore raise many types
-            with _stderr_to(log), contextlib.suppress(Exception):
+            if self.divert_on_failure:  # the command exits after this: its threads print to the log until then
+                StderrDiversion.divert(log)
+            with contextlib.nullcontext() if self.divert_on_failure else _stderr_to(log), contextlib.suppress(Exception):
                 self.manager.wait_until_finished()  # let its threads stop before cleaning up
                 _settle()
             self._discard(int(step))
@@ -125,7 +193,9 @@ class Checkpointer:
     @staticmethod
     def _pass_on(log: Path, start: int) -> None:
         """What a successful orbax call printed (warnings) goes to the terminal after all."""
-        if log.exists() and log.stat().st_size > start:
+        if log.exists() and log.stat().st_size == 0:
+            log.unlink()  # nothing was printed
+        elif log.exists() and log.stat().st_size > start:
             with open(log, "rb") as f:
                 f.seek(start)
                 sys.stderr.write(f.read().decode(errors="replace"))

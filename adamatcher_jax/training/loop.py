@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import shutil
 import signal
 import threading
 import time
@@ -25,7 +26,15 @@ from ..convert import save_npz
 from ..nn.model import AdaMatcher
 from ..progress import Progress
 from . import distributed as dist
-from .checkpoint import Checkpointer, TrainCheckpointError, UnreadableCheckpoint
+from .checkpoint import (
+    Checkpointer,
+    RunWriteError,
+    StderrDiversion,
+    TrainCheckpointError,
+    UnreadableCheckpoint,
+    is_write_failure,
+    short_cause,
+)
 from .data import SyntheticConfig, SyntheticPairs, batches, check_images, list_images
 from .run_config import DataSection, RunConfig, as_run_config
 from .step import check_trainable, compiled_step, data_mesh, init_state, make_optimizer, pmap_batch, pmap_replicate, replicate, shard_batch
@@ -264,8 +273,68 @@ def _check_finite(tree, what: str) -> None:
         raise NonFiniteError(f"{what} holds non-finite values in {len(bad)} arrays (e.g. {bad[0]}); not written")
 
 
+class _WriteFailureThreads:
+    """While a run lasts, a worker thread (TensorBoard's event writer, say) that dies of a write
+    failure prints its traceback to the run's error log instead of the terminal, once stderr is
+    diverted (`divert`); other threads' exceptions go to the previous hook."""
+
+    def __init__(self, log: Path, divert: bool):
+        self.log, self.divert, self.previous = log, divert, None
+
+    def __enter__(self):
+        self.previous = threading.excepthook
+        threading.excepthook = self._hook
+        return self
+
+    def _hook(self, args):
+        if self.divert and is_write_failure(args.exc_value):
+            StderrDiversion.divert(self.log)
+        self.previous(args)
+
+    def __exit__(self, *exc):
+        threading.excepthook = self.previous
+
+
+def _write_failure(e: OSError, path: Path, out: Path, ck: Checkpointer | None, log: Path, divert: bool) -> RunWriteError:
+    """One line for a file of the run that could not be written (not a checkpoint: those raise
+    CheckpointWriteError themselves)."""
+    if divert:
+        StderrDiversion.divert(log)
+    free = ""
+    with contextlib.suppress(OSError):
+        free = f" ({shutil.disk_usage(out).free / 2**20:.0f} MiB free there)"
+    newest = None
+    with contextlib.suppress(Exception):
+        ck.manager.reload()
+        newest = ck.latest_step()
+    intact = f"checkpoint {newest} is the newest intact one" if newest is not None else "no checkpoint was written yet"
+    where = path if path.is_absolute() else path.absolute()
+    return RunWriteError(
+        f"cannot write {where.name} in {where.parent}{free}: {short_cause(e)}; {intact}; "
+        "free space (or fix the folder) and re-run the same command to resume"
+    )
+
+
+@contextlib.contextmanager
+def _writing(path: Path):
+    """Name the file in an OSError raised while writing it (a file object's write does not)."""
+    try:
+        yield
+    except OSError as e:
+        if e.filename is None:
+            e.filename = str(path)
+        raise
+
+
 def train(
-    cfg: RunConfig, out_dir, *, log=print, progress: bool = True, stop_after: int | None = None, resume_step: int | None = None
+    cfg: RunConfig,
+    out_dir,
+    *,
+    log=print,
+    progress: bool = True,
+    stop_after: int | None = None,
+    resume_step: int | None = None,
+    divert_on_write_failure: bool = False,
 ) -> dict:
     """Run (or resume) training; returns a summary dict. `cfg`: a RunConfig (or its dict).
     `stop_after`: leave after this many steps in this call (to train across sittings).
@@ -273,10 +342,34 @@ def train(
 
     SIGTERM and SIGINT (how clusters preempt jobs) write a checkpoint of the current step and raise
     `Preempted`. A step whose loss or gradient is not finite is skipped (counted as `nonfinite` in
-    the metrics); `train.max_nonfinite` of them in a row stop the run with `NonFiniteError`."""
+    the metrics); `train.max_nonfinite` of them in a row stop the run with `NonFiniteError`.
+
+    A file of the run that cannot be written (a full disk, say) raises `RunWriteError` (a checkpoint:
+    `CheckpointWriteError`) with one line naming the file, the free space and the newest intact
+    checkpoint. `divert_on_write_failure` (for a command that exits on it, as train.py does): from
+    that failure on, stderr goes to `RUN/write_errors.log`, where the storage libraries' threads
+    print as they fail in turn; `StderrDiversion.stream()` is still the terminal."""
     cfg = as_run_config(cfg)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    errors_log = out / "write_errors.log"
+    ck_holder: list[Checkpointer] = []
+    try:
+        with _WriteFailureThreads(errors_log, divert_on_write_failure):
+            return _train(cfg, out, log, progress, stop_after, resume_step, divert_on_write_failure, ck_holder)
+    except RunWriteError:
+        raise
+    except OSError as e:
+        if not is_write_failure(e):
+            raise
+        named = e
+        while named is not None and getattr(named, "filename", None) is None:
+            named = named.__context__  # a file's close() failing again after its write failed
+        path = Path(named.filename) if named is not None else out
+        raise _write_failure(e, path, out, ck_holder[0] if ck_holder else None, errors_log, divert_on_write_failure) from None
+
+
+def _train(cfg, out, log, progress, stop_after, resume_step, divert, ck_holder) -> dict:
     t = cfg.train
     source = build_data(cfg)  # first: bad data is refused before the model is built and compiled
     model = AdaMatcher(cfg.model_config(), rngs=nnx.Rngs(t.seed))
@@ -294,7 +387,8 @@ def train(
     mode = t.parallel if parallel else None
     mesh = data_mesh() if parallel else None
     step_fn = _step_for(graphdef, tx, cfg, mesh, mode)
-    ck = Checkpointer(out / "checkpoints", keep=t.keep)
+    ck = Checkpointer(out / "checkpoints", keep=t.keep, divert_on_failure=divert)
+    ck_holder.append(ck)
     data_state = None
     main = dist.is_main()
     if not main:
@@ -321,7 +415,8 @@ def train(
             "images": len(source.paths) + len(skipped),
             "skipped": [{"file": f, "why": w} for f, w in skipped],
         }
-        (out / "data_check.json").write_text(json.dumps(report, indent=1))
+        with _writing(out / "data_check.json"):
+            (out / "data_check.json").write_text(json.dumps(report, indent=1))
     if n_proc > 1:  # this process's pairs of every global batch
         source = dist.ProcessShard(source, local_batch, jax.process_index(), n_proc)
     it = batches(source, local_batch, num_threads=cfg.data.num_threads)
@@ -350,7 +445,8 @@ def train(
     end = t.steps if stop_after is None else min(t.steps, start + stop_after)
     bar = Progress(t.steps, start, unit="steps") if progress and main else None
     metrics_path = out / "metrics.jsonl"
-    tb = open_writer(t.tensorboard, out / "tensorboard", log=log) if main else None
+    with _writing(out / "tensorboard"):  # its writer writes the event file's header at once
+        tb = open_writer(t.tensorboard, out / "tensorboard", log=log) if main else None
     last = {}
     t_last = time.time()
     # non-finite steps, counted on the device (no host sync per step) and read at the log steps
@@ -384,12 +480,14 @@ def train(
                     t_last = time.time()
                     rec = {"step": step, **m, "steps_per_s": n / dt, "pairs_per_s": n * t.batch_size / dt, "time": time.time()}
                     if main:
-                        mf.write(json.dumps(rec) + "\n")
-                        mf.flush()
+                        with _writing(metrics_path):
+                            mf.write(json.dumps(rec) + "\n")
+                            mf.flush()
                     last = rec
                     if tb:
-                        tb.scalars(step, {k: v for k, v in rec.items() if k not in ("step", "time")}, prefix="train/")
-                        tb.flush()
+                        with _writing(tb.log_dir):
+                            tb.scalars(step, {k: v for k, v in rec.items() if k not in ("step", "time")}, prefix="train/")
+                            tb.flush()
                     if bar:
                         bar.update(step, f"loss {m['loss']:.4f} {rec['pairs_per_s']:.2f} pairs/s")
                     if m["nonfinite_total"] and main:
@@ -403,11 +501,13 @@ def train(
                     save(step)
                 if val_pairs is not None and main and (step % t.val_every == 0 or step == t.steps):
                     v = validate(graphdef, host_state(), val_pairs, threshold=t.val_threshold)
-                    mf.write(json.dumps({"step": step, "val": v, "time": time.time()}) + "\n")
-                    mf.flush()
+                    with _writing(metrics_path):
+                        mf.write(json.dumps({"step": step, "val": v, "time": time.time()}) + "\n")
+                        mf.flush()
                     if tb:
-                        tb.scalars(step, v, prefix="val/")
-                        tb.flush()
+                        with _writing(tb.log_dir):
+                            tb.scalars(step, v, prefix="val/")
+                            tb.flush()
                     log(f"\nstep {step} validation: " + ", ".join(f"{k} {x:.3f}" for k, x in v.items()))
                 if stop is not None and stop.agreed(n_proc) and step < end:
                     if ck.latest_step() != step:
@@ -419,12 +519,14 @@ def train(
     if bar:
         bar.close()
     if tb:
-        tb.close()
+        with _writing(tb.log_dir):
+            tb.close()
     hs = host_state()
     if main:
         final = nnx.merge(graphdef, hs.params, hs.rest)
         final.eval()
-        save_npz(final, out / "model.npz")
+        with _writing(out / "model.npz"):
+            save_npz(final, out / "model.npz")
     return {"step": int(hs.step), "last": last, "weights": str(out / "model.npz"), "processes": n_proc, "devices": n_dev}
 
 
