@@ -48,7 +48,7 @@ PAIRS = ["tiny_full_128x160", "padded_masked_320", "scannet_shift_480x640", "mix
 # parallel tests, which start several training processes at once: they come last, when the other
 # worker runs out of modules, so that they do not compete with another heavy module for the cores.
 HEAVY_FIRST = ["test_training.py", "test_transforms.py", "test_notebooks.py", "test_cli.py", "test_bf16.py", "test_datasets.py"]
-LAST = ["test_parallel.py"]
+LAST = ["test_parallel.py", "test_parallel_runs.py"]
 
 
 def pytest_collection_modifyitems(items):

@@ -41,6 +41,7 @@ def _full_ref(q, k, v, qm, km):
     return out * qm[..., :, None, None]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lead", [(), (3,), (2, 2)])
 def test_full_attention_is_masked_softmax_attention(lead):
     q, k, v, cot = _rand(1, (*lead, 12, 2, 8), (*lead, 20, 2, 8), (*lead, 20, 2, 8), (*lead, 12, 2, 8))
@@ -117,6 +118,7 @@ QT_CASES = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("q_hw,kv_hw,topk", QT_CASES)
 def test_quadtree_with_k_covering_every_key_equals_its_dense_form(q_hw, kv_hw, topk):
     lq, lk = q_hw[0] * q_hw[1], kv_hw[0] * kv_hw[1]
@@ -169,6 +171,7 @@ def _explicit_quadtree(q, k, v, q_hw, kv_hw, topk):
     return out.reshape(-1, nh, d)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("q_hw,kv_hw,topk", [((8, 8), (8, 8), (2, 3)), ((8, 4), (4, 8), (3, 5))])
 def test_quadtree_small_k_equals_explicit_selection(q_hw, kv_hw, topk):
     lq, lk = q_hw[0] * q_hw[1], kv_hw[0] * kv_hw[1]
@@ -181,6 +184,7 @@ def test_quadtree_small_k_equals_explicit_selection(q_hw, kv_hw, topk):
     assert np.max(np.abs(np.asarray(got) - np.asarray(dense))) > 1e-3
 
 
+@pytest.mark.slow
 def test_quadtree_ignores_masked_keys_and_batches_under_vmap():
     q, k, v, k2 = _rand(11, (2, 64, 2, 4), (2, 64, 2, 4), (2, 64, 2, 4), (2, 64, 2, 4))
     km = jnp.arange(64)[None].repeat(2, 0) % 3 != 0
@@ -257,6 +261,7 @@ def test_aspan_local_window_equals_direct_gather_and_global_is_pooled_attention(
     np.testing.assert_allclose(g, up * qm[:, None, None], rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_aspan_span_follows_uncertainty_and_gradients_skip_the_flow():
     flow = jnp.zeros((16, 2)) + 3.0
     tight = span_points(flow, jnp.full((16, 2), -10.0), (4, 4), samples=4, radius=5.0, group=2)

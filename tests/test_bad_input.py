@@ -40,6 +40,7 @@ def test_mask_and_scale_errors(model):
         model(im, im, scale1=np.ones((3,), np.float32))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["nan", "constant", "zeros"])
 def test_degenerate_images_give_valid_empty_or_finite(model, kind):
     apply, var = functional(model)

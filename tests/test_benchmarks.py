@@ -257,6 +257,7 @@ def test_reconstruction_benchmark_scores_both_sift_pipelines(tmp_path, monkeypat
     assert "| fountain-P11 | colmap | 3 / 3 |" in md and "| fountain-P11 | sift | 3 / 3 |" in md
 
 
+@pytest.mark.slow
 def test_refine_sift_benchmark_reports_both_methods_on_every_set(tmp_path):
     """benchmarks/refine_sift.py on one pair of each set: both methods, their figures and the
     matching / refinement / RANSAC times, per pair type."""
@@ -277,6 +278,7 @@ def test_refine_sift_benchmark_reports_both_methods_on_every_set(tmp_path):
     assert "sift_ada" in res["homography"]["by_type"]
 
 
+@pytest.mark.slow
 def test_gpu_check_cpu_quick_path(tmp_path, monkeypatch):
     """benchmarks/gpu_check.py --platform cpu --quick: every section runs and reports (the tiny fixture
     pair's parity at float32 precision, the tiny forward with its largest batch in the budget, one

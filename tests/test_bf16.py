@@ -40,6 +40,7 @@ def test_bad_compute_dtype_is_refused():
         tiny(compute_dtype="float16")
 
 
+@pytest.mark.slow
 def test_bf16_layers_compute_in_bf16_and_track_float32(pair):
     f32, bf16 = _models()
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(nnx.state(bf16)) if jnp.issubdtype(x.dtype, jnp.floating))

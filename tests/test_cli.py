@@ -154,6 +154,7 @@ def test_match_pairs_skips_and_reports_failures(tmp_path, weights):
     assert (out / f"{a.stem}_{b.stem}.npz").read_bytes() == b"existing"
 
 
+@pytest.mark.slow
 def test_match_pairs_in_batches_equals_single_pairs(tmp_path):
     """--batch 2 over 3 readable pairs: one full batch and a short one (filled up, results
     dropped); each pair's matches are those of a single `match` call; a bad pair is reported.
@@ -233,6 +234,7 @@ print(json.dumps({"rc": rc, "lines": spy.lines}))
 """
 
 
+@pytest.mark.slow
 def test_cli_says_what_it_does_before_importing_jax(tmp_path):
     a, b = _bundled_pair()
     argv = ["match", a, b, "--resize", "64", "--output", str(tmp_path / "m.npz"), "--viz", str(tmp_path / "m.png")]

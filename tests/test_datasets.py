@@ -118,6 +118,7 @@ def megadepth(tmp_path):
     return root, info, H
 
 
+@pytest.mark.slow
 def test_megadepth_item_geometry(megadepth):
     root, info, H = megadepth
     src = MegaDepthPairs(root, info, resize=128, depth_pad=256, samples_per_scene=None)
@@ -237,6 +238,7 @@ def scannet(tmp_path):
     return root, idx, tmp_path / "intrinsics.npz", H
 
 
+@pytest.mark.slow
 def test_scannet_item_geometry(scannet):
     root, idx, intr, H = scannet
     src = ScanNetPairs(root, idx, intr, size=(128, 96))

@@ -82,6 +82,7 @@ def test_hpatches_layout(tmp_path):
     assert P.hpatches(tmp_path, "i") == []
 
 
+@pytest.mark.slow
 def test_eval_cli_with_model_writes_reports(tmp_path):
     weights = require(REFERENCE / "weights.npz")
     idx = tmp_path / "homography" / "index.json"

@@ -58,6 +58,7 @@ print(json.dumps({"modules": sorted(m for m in ("flax", "adamatcher_jax", "cv2",
 """
 
 
+@pytest.mark.slow
 def test_artifact_runs_with_only_jax_and_equals_the_library(artifact, pair, library, tmp_path):
     meta = json.loads((artifact.parent / (artifact.name + ".json")).read_text())
     assert meta["inputs"]["image0"] == {"shape": [*SIZE, 3], "dtype": "float32"}
@@ -83,6 +84,7 @@ def test_artifact_runs_with_only_jax_and_equals_the_library(artifact, pair, libr
         assert int(z["direction"]) == ref.direction
 
 
+@pytest.mark.slow
 def test_batched_export_with_weights_as_argument(library, pair, tmp_path):
     """batch=2, weights as the first argument (saved next to the artifact): each pair of the batch
     gives the single-pair matches."""
@@ -110,6 +112,7 @@ def test_batched_export_with_weights_as_argument(library, pair, tmp_path):
     assert np.asarray(out["valid"][1]).sum() > 20
 
 
+@pytest.mark.slow
 def test_match_batch_equals_single_matches(library):
     m, _ = library
     a = REPO / "adamatcher_jax" / "assets" / "st_pauls_0.jpg"

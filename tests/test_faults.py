@@ -23,8 +23,6 @@ from adamatcher_jax.training.run_config import load_config
 
 from .conftest import DATA, REPO, require
 
-pytestmark = pytest.mark.slow
-
 
 @pytest.fixture(scope="module")
 def photos(tmp_path_factory):
@@ -63,6 +61,7 @@ def straight(photos, tmp_path_factory):
     return run
 
 
+@pytest.mark.slow
 def test_unreadable_images_are_refused_or_skipped(photos, tmp_path):
     d = tmp_path / "photos"
     shutil.copytree(photos, d)
@@ -98,6 +97,7 @@ def test_a_photo_that_goes_bad_during_the_run_is_replaced_deterministically(phot
         np.testing.assert_array_equal(items[i], again[i]["image0"])
 
 
+@pytest.mark.slow
 def test_a_truncated_checkpoint_falls_back_to_the_newest_intact_one(photos, straight, tmp_path):
     run = tmp_path / "run"
     cfg = cfg_for(photos)
@@ -116,6 +116,7 @@ def test_a_truncated_checkpoint_falls_back_to_the_newest_intact_one(photos, stra
     assert _max_diff(_params(run), _params(straight)) == 0.0
 
 
+@pytest.mark.slow
 def test_a_failed_checkpoint_write_leaves_nothing_half_written(photos, straight, tmp_path, monkeypatch):
     run = tmp_path / "run"
     cfg = cfg_for(photos)
@@ -159,6 +160,7 @@ class _Proxy:
         return self.it.set_state(s)
 
 
+@pytest.mark.slow
 def test_sigterm_writes_a_checkpoint_and_the_resumed_run_is_exact(photos, straight, tmp_path, monkeypatch):
     run = tmp_path / "run"
     cfg = cfg_for(photos, "train.ckpt_every=4")
@@ -180,6 +182,7 @@ def test_sigterm_writes_a_checkpoint_and_the_resumed_run_is_exact(photos, straig
     assert _max_diff(_params(run), _params(straight)) == 0.0
 
 
+@pytest.mark.slow
 def test_non_finite_steps_are_skipped_and_counted_then_stop_the_run(photos, tmp_path, monkeypatch):
     real_batches = loop.batches
 
@@ -241,6 +244,7 @@ def _small_disk(where: Path, size: str):
 
 # where a full disk stops the run: the TensorBoard event file's first bytes (before any step), the
 # second checkpoint (one ~2.3 MB checkpoint fits) and the final model.npz (after checkpoint 2)
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "size, steps, failed, intact",
     [

@@ -35,6 +35,7 @@ def test_one_to_one_targets_are_mutual_nearest_cells():
     np.testing.assert_array_equal(np.asarray(ts)[np.asarray(vs)], np.asarray(same.target0)[np.asarray(same.valid0)])
 
 
+@pytest.mark.slow
 def test_dual_softmax_loss_and_rows():
     cfg = tiny(assignment="one_to_one", scale_alignment=False)
     gt = homography_ground_truth(ZOOM2, (256, 256), (256, 256))

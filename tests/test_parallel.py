@@ -1,13 +1,12 @@
-"""Data parallelism: the sharded steps (shard_map, pmap) equal the single-device step,
-and a 2-process `jax.distributed` run equals one process holding both devices, resume included.
+"""Data parallelism: the sharded steps (shard_map, pmap) equal the single-device step, with one
+collective per dtype for the averages. (The training runs: tests/test_parallel_runs.py.)
 
-Each check runs in a fresh process with 2 virtual CPU devices (global batch of 2 pairs, tiny
+Each step check runs in a fresh process with 2 virtual CPU devices (global batch of 2 pairs, tiny
 preset); compiled steps are shared between them through the persistent compilation cache.
 """
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import textwrap
@@ -17,51 +16,69 @@ import pytest
 
 from .conftest import DATA, REPO, primitives, require, xla_flags
 
-pytestmark = pytest.mark.slow
-
 TWO_DEVICES = xla_flags(2)
 
 COMMON = """
-# 224x224: the smallest pairs training accepts (fastest compile and step)
+# the step train.py compiles for configs/tiny_smoke.json with a global batch of 2 pairs (same
+# optimizer, options and shapes): the shard_map program is the `one` run's, shared through the cache
 import json, sys
 import jax, numpy as np, optax
 from flax import nnx
 sys.path.insert(0, {repo!r})
-from adamatcher_jax import AdaMatcher, tiny
+from adamatcher_jax import AdaMatcher
 from adamatcher_jax.training.data import SyntheticPairs, SyntheticConfig, batches, list_images
-from adamatcher_jax.training.step import compiled_step, data_mesh, init_state, pmap_batch, pmap_replicate, replicate, shard_batch
+from adamatcher_jax.training.run_config import load_config
+from adamatcher_jax.training.step import compiled_step, data_mesh, init_state, make_optimizer
+from adamatcher_jax.training.step import pmap_batch, pmap_replicate, replicate, shard_batch
 assert jax.device_count() == 2
-batch = next(batches(SyntheticPairs(list_images({images!r}), SyntheticConfig(size=224), seed=0), 2, num_threads=1))
-tx = optax.sgd(1.0)  # linear update: new params = params - grad, so parameters compare gradients
-gd, state = init_state(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), tx)
-p0 = [np.asarray(x) for x in jax.tree.leaves(state.params)]
-key = jax.random.key(0)
-single, m1 = compiled_step(gd, tx, None, donate=False)(state, batch, key)  # one device
-g1 = [x - np.asarray(y) for x, y in zip(p0, jax.tree.leaves(jax.device_get(single.params)))]
-r1 = [np.asarray(x, np.float64) for x in jax.tree.leaves(jax.device_get(single.rest)) if np.asarray(x).dtype.kind == "f"]
+cfg = load_config({config!r}, {overrides!r})
+t = cfg.train
+batch = next(batches(SyntheticPairs(list_images({images!r}), SyntheticConfig(size=cfg.data.size), seed=0), 2, num_threads=1))
+tx = make_optimizer(cfg.optim)
+kw = dict(precision=t.precision, padding=t.padding, remat=t.remat, trainable=cfg.optim.trainable)
+gd, state = init_state(AdaMatcher(cfg.model_config(), rngs=nnx.Rngs(0)), tx)
+host = jax.device_get(state)
+key = jax.random.key(t.seed)
 mesh = data_mesh()
+
+
+def first_moment(s):
+    # Adam's first moment after one step from zero is (1 - b1) * the (clipped) gradient: the
+    # gradients compare through it (the parameters after an Adam step would not: round-off-sized
+    # gradients legitimately flip the sign of their update)
+    adam = [x for x in jax.tree.leaves(s.opt_state, is_leaf=lambda x: isinstance(x, optax.ScaleByAdamState))
+            if isinstance(x, optax.ScaleByAdamState)]
+    assert len(adam) == 1
+    return [np.asarray(x) for x in jax.tree.leaves(adam[0].mu)]
+
+
+single, m1 = compiled_step(gd, tx, None, **kw)(jax.device_put(host), batch, key)  # one device
+single = jax.device_get(single)
+g1 = first_moment(single)
+r1 = [np.asarray(x, np.float64) for x in jax.tree.leaves(single.rest) if np.asarray(x).dtype.kind == "f"]
 res = {{}}
 
 def compare(name, new, m, lead=False):
     new = jax.device_get(new)
     pick = (lambda x: np.asarray(x)[0]) if lead else np.asarray
-    g = [x - pick(y) for x, y in zip(p0, jax.tree.leaves(new.params))]
+    g = [pick(x) for x in first_moment(new)]
     r = [pick(x).astype(np.float64) for x in jax.tree.leaves(new.rest) if pick(x).dtype.kind == "f"]
     res[name] = {{
         "loss": [float(m1["loss"]), float(np.asarray(m["loss"]).reshape(-1)[0])],
+        "grad_norm": [float(m1["grad_norm"]), float(np.asarray(m["grad_norm"]).reshape(-1)[0])],
         "grad_rel_diff": max(float(np.max(np.abs(a - b))) for a, b in zip(g1, g)) / max(float(np.max(np.abs(a))) for a in g1),
         "stats_abs_diff": max(float(np.max(np.abs(a - b))) for a, b in zip(r1, r)),
     }}
 """
 
 SHARD_MAP = """
-new, m = compiled_step(gd, tx, mesh, mode="shard_map", donate=False)(replicate(state, mesh), shard_batch(batch, mesh), key)
+new, m = compiled_step(gd, tx, mesh, mode="shard_map", **kw)(replicate(host, mesh), shard_batch(batch, mesh), key)
 compare("shard_map", new, m)
 print(json.dumps(res))
 """
 
 PMAP = """
-new, m = compiled_step(gd, tx, mesh, mode="pmap", donate=False)(pmap_replicate(state, 2), pmap_batch(batch, 2), key)
+new, m = compiled_step(gd, tx, mesh, mode="pmap", **kw)(pmap_replicate(host, 2), pmap_batch(batch, 2), key)
 compare("pmap", new, m, lead=True)
 print(json.dumps(res))
 """
@@ -69,7 +86,9 @@ print(json.dumps(res))
 
 def _run(body, tmp_path):
     script = tmp_path / "parallel.py"
-    script.write_text(COMMON.format(repo=str(REPO), images=str(require(DATA / "natural"))) + textwrap.dedent(body))
+    images, config = str(require(DATA / "natural")), str(REPO / "configs" / "tiny_smoke.json")
+    overrides = [f'data.images=["{images}"]', "train.batch_size=2"]  # as tests/test_parallel_runs.py
+    script.write_text(COMMON.format(repo=str(REPO), images=images, config=config, overrides=overrides) + textwrap.dedent(body))
     env = dict(os.environ, XLA_FLAGS=TWO_DEVICES)
     p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env)
     assert p.returncode == 0, p.stderr[-3000:]
@@ -77,151 +96,32 @@ def _run(body, tmp_path):
 
 
 def _check(r):
-    """Loss within 1e-5 relative; gradients within 3e-3 of max |grad| (float32 reduction order);
-    BatchNorm statistics (global-batch) within 1e-5. Compared through a plain SGD step: after an
-    Adam step, round-off-sized gradients would legitimately flip sign (+- lr).
-    Measured (docs/history/measurement_log.md, 2026-12-18): with XLA's YNNPACK reductions (its default) one device
-    and two agree to 6e-5; with the library's compile options (YNNPACK fusions off,
-    `adamatcher_jax.xla_options`) to 1.9e-3, largest in the backbone's convolution kernels, whose
-    gradients pass BatchNorm's batch statistics; the one-device step itself moves 7e-4 between
-    the two settings."""
-    a, b = r["loss"]
-    assert abs(a - b) <= 1e-5 * abs(a), r
+    """Loss within 1e-5 relative, the gradient norm within 1e-4; gradients (Adam's first moment)
+    within 3e-3 of the largest (float32 reduction order); BatchNorm statistics (global-batch) within
+    1e-5. Measured on configs/tiny_smoke.json at 256 px (2026-12-23): loss 2e-7, gradient norm
+    5.6e-5, gradients 7e-4 (shard_map) and 2.6e-4 (pmap), statistics 1e-6. The differences come from
+    the backbone's convolution kernels, whose gradients pass BatchNorm's batch statistics: with XLA's
+    YNNPACK reductions (its default) one device and two agree to 6e-5, with the library's compile
+    options (YNNPACK fusions off, `adamatcher_jax.xla_options`) to 1.9e-3 (224 px, SGD step,
+    docs/history/measurement_log.md, 2026-12-18). A step that does not average the gradients over
+    the devices, or that normalises with per-device statistics, is off by 1e-1 or more."""
+    for (a, b), tol in zip((r["loss"], r["grad_norm"]), (1e-5, 1e-4)):
+        assert abs(a - b) <= tol * abs(a), r
     assert r["grad_rel_diff"] <= 3e-3 and r["stats_abs_diff"] <= 1e-5, r
 
 
+@pytest.mark.slow
 def test_shard_map_step_equals_single_device(tmp_path):
     """The `axis_name` step (gradients, metrics and BatchNorm statistics averaged over the axis;
     per-pair random draws by global pair index) under shard_map ..."""
     _check(_run(SHARD_MAP, tmp_path)["shard_map"])
 
 
+@pytest.mark.slow
 def test_pmap_step_equals_single_device(tmp_path):
-    """... and under jax.pmap (the single-device reference comes from the compilation cache).
-    (Two processes, not one for both: together they take over the 2-minute limit of one test.)"""
+    """... and under jax.pmap (the single-device reference comes from the compilation cache;
+    one process for both would take over the time limit of one test)."""
     _check(_run(PMAP, tmp_path)["pmap"])
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _train(out, steps, *, processes=1, extra=()):
-    """train.py on the smoke config with a global batch of 2 pairs: one process with 2 devices, or
-    `processes` processes with 1 device each talking through jax.distributed on localhost."""
-    images = str(require(DATA / "natural"))
-    args = [
-        sys.executable,
-        str(REPO / "train.py"),
-        "--config",
-        str(REPO / "configs" / "tiny_smoke.json"),
-        "--out",
-        str(out),
-        "--no-progress",
-        "--set",
-        f'data.images=["{images}"]',
-        f"train.steps={steps}",
-        "train.batch_size=2",
-        "train.ckpt_every=2",
-        *extra,
-    ]
-    if processes == 1:
-        p = subprocess.run(args, capture_output=True, text=True, env=dict(os.environ, XLA_FLAGS=TWO_DEVICES))
-        assert p.returncode == 0, p.stderr[-3000:]
-        return json.loads(p.stdout[p.stdout.index('{\n  "step"') :])  # the summary train.py prints last
-    port = _free_port()
-    env = dict(os.environ, XLA_FLAGS=xla_flags(1))
-    procs = [
-        subprocess.Popen(
-            args + ["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(processes), "--process-id", str(i)],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=env,
-        )
-        for i in range(processes)
-    ]
-    outs = [p.communicate() for p in procs]
-    for p, (_, e) in zip(procs, outs):
-        assert p.returncode == 0, e[-3000:]
-
-
-def _losses(run):
-    return [json.loads(x)["loss"] for x in (run / "metrics.jsonl").read_text().splitlines() if '"loss"' in x]
-
-
-def _params(run):
-    with np.load(run / "model.npz") as z:
-        return {k: z[k] for k in z.files if z[k].dtype.kind == "f"}
-
-
-def _same_params(pa, pb):
-    assert pa.keys() == pb.keys()
-    top = max(float(np.max(np.abs(v))) for v in pa.values())
-    assert max(float(np.max(np.abs(pa[k] - pb[k]))) for k in pa) <= 1e-5 * top
-
-
-def _params_at(run, step):
-    """Parameters (official names) of a run's checkpoint at `step`."""
-    from flax import nnx
-
-    from adamatcher_jax.convert import export_official
-    from adamatcher_jax.nn.model import AdaMatcher
-    from adamatcher_jax.training.checkpoint import Checkpointer
-    from adamatcher_jax.training.run_config import RunConfig
-    from adamatcher_jax.training.step import init_state, make_optimizer
-
-    saved = json.loads((run / "checkpoints" / str(step) / "config.json").read_text())  # the resolved config
-    cfg = RunConfig.from_dict(saved)
-    assert cfg.to_dict() == saved  # the saved JSON is the typed config exactly
-    tx = make_optimizer(cfg.optim)
-    gd, like = init_state(AdaMatcher(cfg.model_config(), rngs=nnx.Rngs(0)), tx)
-    state, _, _ = Checkpointer(run / "checkpoints").restore(like, saved, step=step)
-    model = nnx.merge(gd, state.params, state.rest)
-    return {k: v for k, v in export_official(model).items() if v.dtype.kind == "f"}
-
-
-@pytest.fixture(scope="module")
-def one(tmp_path_factory):
-    """A global batch of 2 pairs: 4 steps of one process holding both devices (checkpoints at 2 and 4)."""
-    run = tmp_path_factory.mktemp("one")
-    return run, _train(run, 4)
-
-
-@pytest.fixture(scope="module")
-def two(tmp_path_factory):
-    """2 steps of 2 processes (1 CPU device each, gloo collectives), each reading its own pair of
-    every batch. (Each 2-process run compiles its step on process 1 again: on CPU its persistent
-    cache key differs from process 0's, and only process 0 writes the cache; distributed.py.)"""
-    run = tmp_path_factory.mktemp("two")
-    _train(run, 2, processes=2)
-    return run
-
-
-def test_one_process_splits_the_batch_over_its_devices(one):
-    run, summary = one
-    assert summary["devices"] == 2 and summary["processes"] == 1 and summary["step"] == 4
-    assert len(_losses(run)) == 4 and np.isfinite(_losses(run)).all()
-    assert sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit()) == [2, 4]
-
-
-def test_two_processes_equal_one_process_with_two_devices(one, two):
-    one, _ = one
-    assert len(_losses(one)) == 4 and len(_losses(two)) == 2
-    np.testing.assert_allclose(_losses(two), _losses(one)[:2], rtol=1e-5)
-    _same_params(_params_at(one, 2), _params(two))
-
-
-def test_two_process_run_resumes_the_same_stream(one, two):
-    """The 2-process run resumes at step 2 from its checkpoint (restored by every process; the
-    data iterator state is the same on both) and continues exactly as the straight run."""
-    one, _ = one
-    _train(two, 4, processes=2)
-    assert len(_losses(two)) == 4
-    np.testing.assert_allclose(_losses(two), _losses(one), rtol=1e-5)
-    _same_params(_params(one), _params(two))
 
 
 def test_packed_pmean_is_the_per_leaf_mean_in_one_collective_per_dtype():

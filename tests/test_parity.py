@@ -32,7 +32,8 @@ def japply(official_model):
     return lambda *a, **k: f(variables, *a, **k)
 
 
-@pytest.fixture(scope="module", params=PAIRS)
+# the smallest pair in the fast tier (`-m "not slow"`), the other three in the full suite
+@pytest.fixture(scope="module", params=[PAIRS[0], *(pytest.param(p, marks=pytest.mark.slow) for p in PAIRS[1:])])
 def run(request, japply):
     z = load_pair(request.param)
     im0, im1, kw = pair_inputs(z)

@@ -53,6 +53,7 @@ def test_blocks_are_marked():
     assert _runnable("python") and _runnable("bash")
 
 
+@pytest.mark.slow
 def test_main_job_command(sandbox):
     work, env = sandbox
     cmd = BLOCKS[0][1].splitlines()[0]
@@ -65,6 +66,7 @@ def test_main_job_command(sandbox):
     assert "compiling for" in p.stderr and " matches" in p.stdout
 
 
+@pytest.mark.slow
 def test_python_blocks_run(sandbox):
     work, env = sandbox
     code = "\n\n".join(c for c, _ in _runnable("python"))

@@ -44,6 +44,7 @@ def _reference_head(params, sim):
     return jnp.einsum("khwc,c->khw", h, w2) + b2
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("nw", [5, 6, 7, 11, 13, 25])
 def test_canvas_equals_exact_size(nw):
     k, c = 6, 16

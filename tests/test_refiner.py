@@ -35,6 +35,7 @@ def images():
     return jnp.asarray(rng.random((64, 96, 3)), jnp.float32), jnp.asarray(rng.random((64, 96, 3)), jnp.float32)
 
 
+@pytest.mark.slow
 def test_the_matchers_own_coarse_matches_give_its_own_refinement(model, images):
     im0, im1 = images
     out, st = model(im0, im1, return_intermediates=True)
@@ -87,6 +88,7 @@ def test_scale_from_matches():
     assert (int(d), float(s)) == (0, 1.0)  # fewer than two matches: no estimate
 
 
+@pytest.mark.slow
 def test_gradients_flow_to_the_keypoints(model, images):
     im0, im1 = images
     k0 = jnp.asarray([[20.3, 17.8], [50.1, 30.2], [70.6, 40.9], [33.3, 50.5]], jnp.float32)
@@ -139,6 +141,7 @@ def test_bad_input_gives_one_line_errors_or_an_empty_result(model):
     assert empty["keypoints0"].shape == (0, 2) and empty["std"].shape == (0,)
 
 
+@pytest.mark.slow
 def test_refine_command_and_eval_with_sift(tmp_path):
     """`adamatcher-jax refine` on the bundled pair with SIFT matches, then with keypoints + scores;
     bad files get one line; `eval homography --sift --refine` on one pair."""

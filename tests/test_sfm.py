@@ -136,6 +136,7 @@ def bundled():
     return load_official(default_weights())
 
 
+@pytest.mark.slow
 def test_features_once_per_image_equal_the_pair_matcher(bundled):
     from adamatcher_jax import io
     from adamatcher_jax.matcher import Matcher
@@ -220,6 +221,7 @@ def test_reconstruction_refuses_an_existing_out_dir_and_overwrites_on_request(sm
         reconstruct(images, other, Settings(resize=SIZE), log=lambda m: None, progress=False)
 
 
+@pytest.mark.slow
 def test_an_interrupted_run_resumes_from_the_pairs_already_matched(small, tmp_path, monkeypatch):
     images, out_full, _, _ = small
     from adamatcher_jax.sfm import pipeline
@@ -357,6 +359,7 @@ def _db_contents(path):
     return kps, matches
 
 
+@pytest.mark.slow
 def test_two_processes_write_the_same_database_as_one(small, tmp_path):
     """Two jax.distributed processes with two CPU devices each: the pairs are split over the
     processes and, within each, over its devices; process 0 merges and maps the union."""

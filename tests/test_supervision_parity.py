@@ -36,6 +36,7 @@ def computed():
     return {c: (load(f"supervision_{c}"), ours(load(f"supervision_{c}"))) for c in CASES}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", CASES)
 def test_ground_truth_equals_official(computed, case):
     z, gt = computed[case]

@@ -19,8 +19,6 @@ from adamatcher_jax.training.step import init_state, make_optimizer
 
 from .conftest import DATA, REPO, require, steps_on_one_pair
 
-pytestmark = pytest.mark.slow
-
 
 def smoke_config(**over):
     images = str(require(DATA / "natural"))
@@ -50,6 +48,7 @@ def _restore(cfg, run):
     return Checkpointer(run / "checkpoints").restore(like, cfg.to_dict())
 
 
+@pytest.mark.slow
 def test_resume_is_exact(runs):
     cfg, a, b = runs
     sa, da, _ = _restore(cfg, a)
@@ -78,6 +77,7 @@ def test_resume_is_exact(runs):
     assert [r["loss"] for r in la] == [r["loss"] for r in lb]
 
 
+@pytest.mark.slow
 def test_tensorboard_scalars_follow_metrics(runs):
     """With tensorboard installed (the dev extra), the run writes the logged metrics as scalars."""
     pytest.importorskip("tensorboard")
@@ -92,6 +92,7 @@ def test_tensorboard_scalars_follow_metrics(runs):
     assert "train/grad_norm" in ea.Tags()["scalars"]
 
 
+@pytest.mark.slow
 def test_gradient_finite_nonzero_and_steps_lower_the_loss(runs):
     """The issue-3 check: on ONE synthetic pair, the total loss has finite, non-zero gradients and a
     few AdamW steps lower it."""
@@ -99,6 +100,7 @@ def test_gradient_finite_nonzero_and_steps_lower_the_loss(runs):
     steps_on_one_pair(tiny(), cfg.data.images)
 
 
+@pytest.mark.slow
 def test_incompatible_or_corrupt_checkpoint_is_refused(runs, tmp_path):
     cfg, _, b = runs
     with pytest.raises(TrainCheckpointError, match="different 'optim'"):
@@ -114,6 +116,7 @@ def test_incompatible_or_corrupt_checkpoint_is_refused(runs, tmp_path):
         _restore(cfg, broken)
 
 
+@pytest.mark.slow
 def test_weights_from_a_run_checkpoint(runs, tmp_path, capsys):
     """`RUN@STEP` (and a run still training: its latest checkpoint) load as weights everywhere
     load_official does (Matcher, the CLI's --weights, convert)."""
@@ -151,6 +154,7 @@ def test_weights_from_a_run_checkpoint(runs, tmp_path, capsys):
     assert "no checkpoint 7 (checkpoints: 2, 4)" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_train_cli_config_and_errors(tmp_path):
     run = [sys.executable, str(REPO / "train.py"), "--config", str(REPO / "configs" / "tiny_smoke.json"), "--out", str(tmp_path)]
     p = subprocess.run(run + ["--set", "train.steps=3", "--print-config"], capture_output=True, text=True)
@@ -178,6 +182,7 @@ def test_unsupported_data_kind_is_a_clear_error(tmp_path):
             train(cfg, tmp_path / name, progress=False)
 
 
+@pytest.mark.slow
 def test_training_starts_from_given_weights(tmp_path):
     """`model.init` loads a model.npz of ours (its embedded config is not a weight) or official
     weights; with no step taken, the run's model.npz holds exactly those weights."""
@@ -193,6 +198,7 @@ def test_training_starts_from_given_weights(tmp_path):
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+@pytest.mark.slow
 def test_homography_validation_of_the_bundled_model():
     """Validation on held-out synthetic pairs reports sane figures for the bundled model, at the
     512 px of its last training stage (measured on these 6 pairs with its saved 0.2 threshold:

@@ -60,6 +60,7 @@ def _assert_same_matches_any_slot_order(a, b, atol):
     _assert_tree_close([getattr(a, f) for f in rest], [getattr(b, f) for f in rest], atol=atol)
 
 
+@pytest.mark.slow
 def test_jit_equals_eager(jitted):
     apply, f, var = jitted
     im0, im1 = _images(0)
@@ -68,6 +69,7 @@ def test_jit_equals_eager(jitted):
     assert eager.keypoints0.shape == (64, 2) and eager.valid.dtype == jnp.bool_
 
 
+@pytest.mark.slow
 def test_vmap_equals_loop(jitted):
     apply, f, var = jitted
     a0, a1 = _images(1)
@@ -77,6 +79,7 @@ def test_vmap_equals_loop(jitted):
         _assert_tree_close(jax.tree.map(lambda x, i=i: x[i], batched), single)
 
 
+@pytest.mark.slow
 def test_vmap_with_batch_axis_keeps_one_canvas_and_equals_loop(tiny_model, jitted):
     """With `batch_axis`, the canvas switch of the refinement stays a switch under vmap (vmap turns
     a per-pair switch into a select over every canvas), and the results are the single-pair ones."""
@@ -123,6 +126,7 @@ def test_no_retrace_for_same_shapes(tiny_model):
     assert len(traces) == 2  # a new shape traces (and compiles) once more
 
 
+@pytest.mark.slow
 def test_gradients_finite_tiny(tiny_model):
     apply, (params, rest) = functional(tiny_model, differentiable=True)
     im0, im1 = _images(4)
@@ -164,6 +168,7 @@ def test_refined_keypoints_carry_gradients(official_model):
         assert np.isfinite(np.asarray(x)).all()
 
 
+@pytest.mark.slow
 def test_one_to_one_assignment_is_mutual():
     """The LoFTR-style ablation: every cell appears in at most one match, on both sides."""
     import dataclasses

@@ -16,8 +16,6 @@ from adamatcher_jax.convert import save_npz
 
 from .conftest import DATA, require, steps_on_one_pair
 
-pytestmark = pytest.mark.slow
-
 VARIANTS = [
     ("quadtree", "cfi", {}),
     ("aspan", "cfi", {}),
@@ -27,6 +25,7 @@ VARIANTS = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("attention,interaction,extra", VARIANTS)
 def test_variant_trains(attention, interaction, extra):
     cfg = tiny(attention=attention, interaction=interaction, **extra)
@@ -70,6 +69,7 @@ def test_parameters_of_each_variant():
     assert len({n.split(".")[2] for n in loftr if n.startswith("feature_interaction.layers.")}) == 8
 
 
+@pytest.mark.slow
 def test_saved_config_keeps_the_variant_and_batched_and_exported_matching_agree(tmp_path):
     attention, interaction = "quadtree", "cfi"  # the grid variant with its own parameters
     from adamatcher_jax import Matcher

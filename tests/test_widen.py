@@ -83,6 +83,7 @@ def test_split_factors_sum_to_one_and_take_opposite_signs_at_large_jitter(jitter
     assert (f.min() < 0) == (jitter == 1.0)
 
 
+@pytest.mark.slow
 def test_wide_model_matches_like_the_narrow_one(narrow, wide):
     a = io.read_image(ASSETS / "st_pauls_0.jpg")
     b = io.read_image(ASSETS / "st_pauls_1.jpg")

@@ -32,6 +32,7 @@ def model():
     return AdaMatcher(tiny(max_matches=32, fine_chunk=16), rngs=nnx.Rngs(0))
 
 
+@pytest.mark.slow
 def test_matcher_compiles_without_ynn_fusions(model):
     rng = np.random.default_rng(0)
     img = (rng.random((64, 64, 3)) * 255).astype(np.uint8)
