@@ -44,11 +44,20 @@ PAIRS = ["tiny_full_128x160", "padded_masked_320", "scannet_shift_480x640", "mix
 
 
 # Module order for `-n 2 --dist loadfile` (pytest's options in pyproject.toml): the heavy modules
-# first, so each worker starts on a long one and the short ones fill the gaps -- except the data-
-# parallel tests, which start several training processes at once: they come last, when the other
-# worker runs out of modules, so that they do not compete with another heavy module for the cores.
-HEAVY_FIRST = ["test_training.py", "test_transforms.py", "test_notebooks.py", "test_cli.py", "test_bf16.py", "test_datasets.py"]
-LAST = ["test_parallel.py", "test_parallel_runs.py"]
+# first, so each worker starts on a long one and the short ones fill the gaps -- except the
+# data-parallel training runs, which start two training processes at once: they come last, when the
+# other worker runs out of modules, so that they do not compete with another heavy module for the
+# cores. (The sharded-step checks of test_parallel.py run one process each: they go early.)
+HEAVY_FIRST = [
+    "test_training.py",
+    "test_parallel.py",
+    "test_transforms.py",
+    "test_notebooks.py",
+    "test_cli.py",
+    "test_bf16.py",
+    "test_datasets.py",
+]
+LAST = ["test_parallel_runs.py"]
 
 
 def pytest_collection_modifyitems(items):

@@ -24,7 +24,7 @@ NUMBERED_WORK = re.compile(r"\b(?:sessions?|issues?|tickets?|sprints?)[ _#-]?\d+
 
 
 def _documents():
-    docs = [REPO / "README.md", REPO / "CHANGELOG.md"]
+    docs = [REPO / "README.md", REPO / "CHANGELOG.md", REPO / "CONTRIBUTING.md"]
     for folder in ("docs", "configs", "benchmarks"):
         docs += sorted((REPO / folder).rglob("*.md"))
     return docs
@@ -89,7 +89,7 @@ def test_no_numbered_work_periods_or_ticket_numbers():
     date) and its results, not the way its development was organised."""
     files = [str(p.relative_to(REPO)) for p in _documents()]
     listed = subprocess.run(
-        ["git", "ls-files", "adamatcher_jax", "benchmarks", "configs", "docs", "README.md", "train.py"],
+        ["git", "ls-files", "adamatcher_jax", "benchmarks", "configs", "docs", "README.md", "CONTRIBUTING.md", "train.py"],
         cwd=REPO,
         capture_output=True,
         text=True,

@@ -52,47 +52,68 @@ def first_moment(s):
     return [np.asarray(x) for x in jax.tree.leaves(adam[0].mu)]
 
 
-single, m1 = compiled_step(gd, tx, None, **kw)(jax.device_put(host), batch, key)  # one device
-single = jax.device_get(single)
-g1 = first_moment(single)
-r1 = [np.asarray(x, np.float64) for x in jax.tree.leaves(single.rest) if np.asarray(x).dtype.kind == "f"]
-res = {{}}
+
+def stats(s):
+    return [np.asarray(x, np.float64) for x in jax.tree.leaves(s.rest) if np.asarray(x).dtype.kind == "f"]
+
 
 def compare(name, new, m, lead=False):
+    # `new`: the sharded step's state; against the single-device reference
+    ref = np.load({reference!r})
+    g1 = [ref[f"g{{i}}"] for i in range(int(ref["n_g"]))]
+    r1 = [ref[f"r{{i}}"] for i in range(int(ref["n_r"]))]
     new = jax.device_get(new)
     pick = (lambda x: np.asarray(x)[0]) if lead else np.asarray
     g = [pick(x) for x in first_moment(new)]
     r = [pick(x).astype(np.float64) for x in jax.tree.leaves(new.rest) if pick(x).dtype.kind == "f"]
-    res[name] = {{
-        "loss": [float(m1["loss"]), float(np.asarray(m["loss"]).reshape(-1)[0])],
-        "grad_norm": [float(m1["grad_norm"]), float(np.asarray(m["grad_norm"]).reshape(-1)[0])],
+    assert len(g) == len(g1) and len(r) == len(r1)
+    print(json.dumps({{
+        "loss": [float(ref["loss"]), float(np.asarray(m["loss"]).reshape(-1)[0])],
+        "grad_norm": [float(ref["grad_norm"]), float(np.asarray(m["grad_norm"]).reshape(-1)[0])],
         "grad_rel_diff": max(float(np.max(np.abs(a - b))) for a, b in zip(g1, g)) / max(float(np.max(np.abs(a))) for a in g1),
         "stats_abs_diff": max(float(np.max(np.abs(a - b))) for a, b in zip(r1, r)),
-    }}
+    }}))
+"""
+
+REFERENCE = """
+single, m1 = compiled_step(gd, tx, None, **kw)(jax.device_put(host), batch, key)  # one device
+single = jax.device_get(single)
+g1, r1 = first_moment(single), stats(single)
+np.savez({reference!r}, loss=m1["loss"], grad_norm=m1["grad_norm"], n_g=len(g1), n_r=len(r1),
+         **{{f"g{{i}}": x for i, x in enumerate(g1)}}, **{{f"r{{i}}": x for i, x in enumerate(r1)}})
+print("{{}}")
 """
 
 SHARD_MAP = """
 new, m = compiled_step(gd, tx, mesh, mode="shard_map", **kw)(replicate(host, mesh), shard_batch(batch, mesh), key)
 compare("shard_map", new, m)
-print(json.dumps(res))
 """
 
 PMAP = """
 new, m = compiled_step(gd, tx, mesh, mode="pmap", **kw)(pmap_replicate(host, 2), pmap_batch(batch, 2), key)
 compare("pmap", new, m, lead=True)
-print(json.dumps(res))
 """
 
 
-def _run(body, tmp_path):
-    script = tmp_path / "parallel.py"
+def _run(body, folder, reference):
+    script = folder / "parallel.py"
     images, config = str(require(DATA / "natural")), str(REPO / "configs" / "tiny_smoke.json")
     overrides = [f'data.images=["{images}"]', "train.batch_size=2"]  # as tests/test_parallel_runs.py
-    script.write_text(COMMON.format(repo=str(REPO), images=images, config=config, overrides=overrides) + textwrap.dedent(body))
+    common = COMMON.format(repo=str(REPO), images=images, config=config, overrides=overrides, reference=str(reference))
+    script.write_text(common + textwrap.dedent(body).format(reference=str(reference)))
     env = dict(os.environ, XLA_FLAGS=TWO_DEVICES)
     p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env)
     assert p.returncode == 0, p.stderr[-3000:]
     return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The single-device step on the global batch (its state saved for the sharded steps to compare
+    with): one compile shared by both checks."""
+    folder = tmp_path_factory.mktemp("single_device")
+    _run(REFERENCE, folder, folder / "reference.npz")
+    return folder / "reference.npz"
 
 
 def _check(r):
@@ -103,25 +124,24 @@ def _check(r):
     the backbone's convolution kernels, whose gradients pass BatchNorm's batch statistics: with XLA's
     YNNPACK reductions (its default) one device and two agree to 6e-5, with the library's compile
     options (YNNPACK fusions off, `adamatcher_jax.xla_options`) to 1.9e-3 (224 px, SGD step,
-    docs/history/measurement_log.md, 2026-12-18). A step that does not average the gradients over
-    the devices, or that normalises with per-device statistics, is off by 1e-1 or more."""
+    docs/history/measurement_log.md, 2026-12-18). A shard_map step that does not average the
+    gradients over the devices fails: gradients off by 0.52 of the largest, gradient norm 28 vs 22."""
     for (a, b), tol in zip((r["loss"], r["grad_norm"]), (1e-5, 1e-4)):
         assert abs(a - b) <= tol * abs(a), r
     assert r["grad_rel_diff"] <= 3e-3 and r["stats_abs_diff"] <= 1e-5, r
 
 
 @pytest.mark.slow
-def test_shard_map_step_equals_single_device(tmp_path):
+def test_shard_map_step_equals_single_device(reference, tmp_path):
     """The `axis_name` step (gradients, metrics and BatchNorm statistics averaged over the axis;
     per-pair random draws by global pair index) under shard_map ..."""
-    _check(_run(SHARD_MAP, tmp_path)["shard_map"])
+    _check(_run(SHARD_MAP, tmp_path, reference))
 
 
 @pytest.mark.slow
-def test_pmap_step_equals_single_device(tmp_path):
-    """... and under jax.pmap (the single-device reference comes from the compilation cache;
-    one process for both would take over the time limit of one test)."""
-    _check(_run(PMAP, tmp_path)["pmap"])
+def test_pmap_step_equals_single_device(reference, tmp_path):
+    """... and under jax.pmap."""
+    _check(_run(PMAP, tmp_path, reference))
 
 
 def test_packed_pmean_is_the_per_leaf_mean_in_one_collective_per_dtype():
