@@ -404,25 +404,41 @@ def candidate_rows(mask0_d8, mask1_d8):
     return jnp.minimum(n * TRAIN_FRACTION_NUM // TRAIN_FRACTION_DEN, MAX_TRAIN_ROWS)
 
 
+class ForcedRows(NamedTuple):
+    """Recorded sampling draws given in place of the PRNG key of `sample_rows` (teacher forcing, as
+    the training-parity tests replay the official code's `torch.randint` results).
+
+    pred_query [rows] int: the query cell of each prediction row (rows < n_keep); pad_rank [rows]
+    int: for each pad row (n_keep <= row < n_train), the rank of its match among the direction's
+    ground-truth matches in ascending query-cell order (the official list's order)."""
+
+    pred_query: jax.Array
+    pad_rank: jax.Array
+
+
 def sample_rows(key, proposals: TrainProposals, gt_valid, gt_target, n_train, rows: int):
     """Fixed-size fine rows: predictions then ground-truth pads (official sampling, `jax.random`).
 
     Predictions: all of them if n_pred <= n_train - 200, else n_train - 200 drawn with replacement;
     pads: n_train - (predictions kept) drawn with replacement from the GT matches of the direction.
-    Returns (query [rows], partner [rows], valid [rows], is_pad [rows]).
+    key: a PRNG key, or `ForcedRows` (recorded draws). Returns (query [rows], partner [rows],
+    valid [rows], is_pad [rows]).
     """
     n_pred = jnp.sum(proposals.valid).astype(jnp.int32)
     n_gt = jnp.sum(gt_valid).astype(jnp.int32)
     all_pred = n_pred <= n_train - MIN_GT_PADS
     n_keep = jnp.where(all_pred, n_pred, n_train - MIN_GT_PADS)
-    k1, k2 = jax.random.split(key)
     s = jnp.arange(rows, dtype=jnp.int32)
-    r_pred = jax.random.randint(k1, (rows,), 0, jnp.maximum(n_pred, 1))
-    r_gt = jax.random.randint(k2, (rows,), 0, jnp.maximum(n_gt, 1))
-    rank = jnp.where(all_pred, s, r_pred)
-    pidx = jnp.searchsorted(jnp.cumsum(proposals.valid.astype(jnp.int32)), rank + 1, side="left")
-    gidx = jnp.searchsorted(jnp.cumsum(gt_valid.astype(jnp.int32)), r_gt + 1, side="left")
     lq = proposals.valid.shape[0]
+    if isinstance(key, ForcedRows):
+        pidx, r_gt = jnp.asarray(key.pred_query, jnp.int32), jnp.asarray(key.pad_rank, jnp.int32)
+    else:
+        k1, k2 = jax.random.split(key)
+        r_pred = jax.random.randint(k1, (rows,), 0, jnp.maximum(n_pred, 1))
+        r_gt = jax.random.randint(k2, (rows,), 0, jnp.maximum(n_gt, 1))
+        rank = jnp.where(all_pred, s, r_pred)
+        pidx = jnp.searchsorted(jnp.cumsum(proposals.valid.astype(jnp.int32)), rank + 1, side="left")
+    gidx = jnp.searchsorted(jnp.cumsum(gt_valid.astype(jnp.int32)), r_gt + 1, side="left")
     pidx = jnp.minimum(pidx, lq - 1).astype(jnp.int32)
     gidx = jnp.minimum(gidx, lq - 1).astype(jnp.int32)
     is_pred = s < n_keep
@@ -433,19 +449,30 @@ def sample_rows(key, proposals: TrainProposals, gt_valid, gt_target, n_train, ro
 
 
 class TrainingRows(NamedTuple):
-    """The fine rows of one pair in training: direction, query and partner cells, validity."""
+    """The fine rows of one pair in training: direction, query and partner cells, validity; the
+    proposals they were drawn from (dense over the query cells, `TrainProposals`) and n_train."""
 
     direction: jax.Array
     query: jax.Array
     partner: jax.Array
     valid: jax.Array
     num_proposals: jax.Array
+    proposals: TrainProposals | None = None
+    n_train: jax.Array | None = None
 
 
-def training_rows(st: CoarseStage, gt_coarse, mask0_d8, mask1_d8, key, n_rows: int, cfg) -> TrainingRows:
+def train_row_budget(mask0_d8, mask1_d8, n_rows: int, masked: bool):
+    """n_train of one pair: min(int(0.3 * n_cand), 2500) with the official n_cand -- max(L0, L1)
+    without masks (`n_rows`, static), the smaller valid area with masks (`candidate_rows`)."""
+    return jnp.minimum(candidate_rows(mask0_d8, mask1_d8), n_rows) if masked else jnp.int32(n_rows)
+
+
+def training_rows(st: CoarseStage, gt_coarse, mask0_d8, mask1_d8, key, n_rows: int, cfg, masked: bool = True) -> TrainingRows:
     """Training proposals of the stage's direction (patch probability > conf_threshold over the
     training patches, `training_proposals`), then `n_rows` rows of predictions and ground-truth
-    pads (`sample_rows`). gt_coarse: `supervision.CoarseTargets` (valid0/1, target0/1)."""
+    pads (`sample_rows`; key: a PRNG key or `ForcedRows`). gt_coarse: `supervision.CoarseTargets`
+    (valid0/1, target0/1). masked: whether the batch has image masks (the official row budget
+    differs, `train_row_budget`)."""
     hw0, hw1 = mask0_d8.shape, mask1_d8.shape
     l0, l1 = hw0[0] * hw0[1], hw1[0] * hw1[1]
     m0, m1 = mask0_d8.reshape(-1), mask1_d8.reshape(-1)
@@ -465,13 +492,13 @@ def training_rows(st: CoarseStage, gt_coarse, mask0_d8, mask1_d8, key, n_rows: i
         return direction_rows(st.scores.p0, st.patch_prob0, hw1, train1, m0, c.valid0, c.target0)
 
     props, gt_valid, gt_target = jax.lax.cond(st.direction == 1, dir1, dir0)
-    n_train = jnp.minimum(candidate_rows(mask0_d8, mask1_d8), n_rows)
+    n_train = train_row_budget(mask0_d8, mask1_d8, n_rows, masked)
     query, partner, valid, _ = sample_rows(key, props, gt_valid, gt_target, n_train, n_rows)
-    return TrainingRows(st.direction, query, partner, valid, jnp.sum(props.valid))
+    return TrainingRows(st.direction, query, partner, valid, jnp.sum(props.valid), props, n_train)
 
 
 def one_to_one_training_rows(
-    scores: CoarseScores, gt_valid, gt_target, mask0_d8, mask1_d8, key, n_rows: int, threshold: float
+    scores: CoarseScores, gt_valid, gt_target, mask0_d8, mask1_d8, key, n_rows: int, threshold: float, masked: bool = True
 ) -> TrainingRows:
     """The training rows of the one-to-one ablation (LoFTR): the mutual nearest neighbours of the
     dual softmax above `threshold` (image-0 cells query, direction 0), then ground-truth pads drawn
@@ -480,6 +507,6 @@ def one_to_one_training_rows(
     m0, m1 = mask0_d8.reshape(-1), mask1_d8.reshape(-1)
     p = mutual_nearest_proposals(scores, m0, m1, threshold, m0.shape[0])
     props = TrainProposals(p.cell1, p.score, p.valid)
-    n_train = jnp.minimum(candidate_rows(mask0_d8, mask1_d8), n_rows)
+    n_train = train_row_budget(mask0_d8, mask1_d8, n_rows, masked)
     query, partner, valid, _ = sample_rows(key, props, gt_valid, gt_target, n_train, n_rows)
-    return TrainingRows(jnp.int32(0), query, partner, valid, jnp.sum(props.valid))
+    return TrainingRows(jnp.int32(0), query, partner, valid, jnp.sum(props.valid), props, n_train)

@@ -210,11 +210,34 @@ class MultiHeadAttention(nnx.Module):
         return self.merge(_merge_heads(msg))
 
 
+class DropoutMasks(NamedTuple):
+    """Keep masks given in place of a dropout PRNG key, to replay recorded draws (teacher forcing,
+    as the training-parity tests do with the official code's masks). The leading axes follow the
+    splits the key would go through (`split_key`), the trailing ones are the dropped tensor's."""
+
+    keep: jax.Array
+
+
+def split_key(key, n: int) -> list:
+    """`jax.random.split(key, n)` as a list; None stays None, `DropoutMasks` splits its leading axis."""
+    if key is None:
+        return [None] * n
+    if isinstance(key, DropoutMasks):
+        if key.keep.shape[0] != n:
+            raise ValueError(f"DropoutMasks: leading axis {key.keep.shape[0]} where the key splits into {n}")
+        return [DropoutMasks(key.keep[i]) for i in range(n)]
+    return list(jax.random.split(key, n))
+
+
 def dropout(x, rate: float, key):
-    """Inverted dropout; identity when key is None (evaluation)."""
+    """Inverted dropout; identity when key is None (evaluation). key: a PRNG key, or the keep mask
+    itself (`DropoutMasks`, reshaped to x)."""
     if key is None or rate == 0.0:
         return x
-    keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
+    if isinstance(key, DropoutMasks):
+        keep = key.keep.reshape(x.shape).astype(bool)
+    else:
+        keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
     return jnp.where(keep, x / (1.0 - rate), 0.0)
 
 
@@ -233,7 +256,7 @@ class DecoderLayer(nnx.Module):
         self.norm3 = layer_norm(d, rngs=rngs)
 
     def __call__(self, tgt, memory, pos, memory_mask=None, key=None):
-        k1, k2 = (None, None) if key is None else jax.random.split(key)
+        k1, k2 = split_key(key, 2)
         t2 = self.norm1(tgt)
         qk = t2 + pos
         tgt = tgt + dropout(self.self_attn(qk, qk, t2), self.dropout_rate, k1)
@@ -247,9 +270,10 @@ class TransformerDecoder(nnx.Module):
         self.layers = nnx.List([DecoderLayer(d, nhead, rngs=rngs, full=full) for _ in range(num_layers)])
 
     def __call__(self, tgt, memory, pos, memory_mask=None, key=None):
-        """key: PRNG key for training-mode dropout (None = evaluation)."""
+        """key: PRNG key for training-mode dropout (None = evaluation; `DropoutMasks` [layers, 2, ...]:
+        recorded keep masks)."""
         outs = []
-        keys = [None] * len(self.layers) if key is None else list(jax.random.split(key, len(self.layers)))
+        keys = split_key(key, len(self.layers))
         for layer, k in zip(self.layers, keys):
             tgt = layer(tgt, memory, pos, memory_mask, k)
             outs.append(tgt)

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from .attention import AttentionOptions, EncoderLayer, TransformerDecoder
+from .attention import AttentionOptions, EncoderLayer, TransformerDecoder, split_key
 from .layers import conv
 
 
@@ -102,8 +102,9 @@ class FeatureInteraction(nnx.Module):
 
     def __call__(self, x0, x1, hw0, hw1, m0, m1, key=None) -> InteractionOutput:
         """x0 [L0, C], x1 [L1, C] (features + PE); hw = (h, w) of the 1/8 grids; m = [L] bool masks.
-        key: PRNG key of the training-mode dropout in the query decoder (None = evaluation)."""
-        k0, k1 = (None, None) if key is None else jax.random.split(key)
+        key: PRNG key of the training-mode dropout in the query decoder (None = evaluation), or
+        `attention.DropoutMasks` [2 images, decoder layers, 2 sites, ...] replaying recorded masks."""
+        k0, k1 = split_key(key, 2)
         x0, x1, fa0, fa1 = _self_cross(self.layers1, x0, x1, m0, m1, hw0, hw1)
         pos = self.feature_embed[...]
         tgt = jnp.zeros_like(pos)

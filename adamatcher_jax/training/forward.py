@@ -32,8 +32,24 @@ from flax import nnx
 
 from ..losses import FineRows, LossInputs, adamatcher_loss, one_to_one_loss
 from ..matching import assignment, refinement
+from ..nn.attention import DropoutMasks
 from ..nn.fine import FinePair
 from ..supervision import DepthView, GroundTruth, depth_ground_truth, homography_ground_truth, one_to_one_targets
+
+
+class ForcedDraws(NamedTuple):
+    """Recorded random draws that replace those of the training forward's key (teacher forcing:
+    the training-parity tests replay the official code's dropout masks and `torch.randint` results
+    through it; the training step never passes one). Per pair, batched on axis 0 in
+    `training_loss`.
+
+    dropout_keep [B, 2 images, decoder layers, 2 sites, 1, d_model] bool: the query decoder's keep
+    masks (image 0's decoder first; per layer, after the self- then the cross-attention);
+    pred_query / pad_rank [B, rows] int: the sampled rows (`assignment.ForcedRows`)."""
+
+    dropout_keep: jax.Array
+    pred_query: jax.Array
+    pad_rank: jax.Array
 
 
 class PairOutputs(NamedTuple):
@@ -46,26 +62,46 @@ class PairOutputs(NamedTuple):
     num_proposals: jax.Array
 
 
-def pair_forward(model, f8_0, f2_0, f8_1, f2_1, mask0, mask1, gt: GroundTruth, key, n_rows: int) -> PairOutputs:
+class PairDetails(NamedTuple):
+    """The intermediate results of one pair (`training_loss(..., details=True)`): the interaction
+    module's output, the coarse stage, the fine rows, the refinement and the loss's inputs."""
+
+    interaction: object
+    stage: object
+    rows: object
+    fine: object
+    loss_inputs: LossInputs
+
+
+def pair_forward(
+    model, f8_0, f2_0, f8_1, f2_1, mask0, mask1, gt: GroundTruth, key, n_rows: int, *, masked: bool = True, forced=None, details=False
+):
     """Everything after the backbone for one pair in training mode: the interaction module, the
-    shared coarse stage on predicted + ground-truth patches, the training rows and the refinement."""
+    shared coarse stage on predicted + ground-truth patches, the training rows and the refinement.
+    masked: the batch has image masks (the official row budget differs); forced: this pair's
+    `ForcedDraws` (then `key` is not used). Returns `PairOutputs` (and `PairDetails` if details)."""
     cfg = model.cfg
     (H0, W0), (H1, W1) = mask0.shape, mask1.shape
     hw0, hw1 = (H0 // 8, W0 // 8), (H1 // 8, W1 // 8)
     l0, l1 = hw0[0] * hw0[1], hw1[0] * hw1[1]
     m0_d8, m1_d8 = mask0[::8, ::8], mask1[::8, ::8]
     m0_l0, m1_l0 = mask0[::32, ::32], mask1[::32, ::32]
-    k_drop, k_rows = jax.random.split(key)
+    if forced is None:
+        k_drop, k_rows = jax.random.split(key)
+    else:
+        k_drop, k_rows = DropoutMasks(forced.dropout_keep), assignment.ForcedRows(forced.pred_query, forced.pad_rank)
     inter = model.interact(f8_0, f8_1, m0_d8, m1_d8, key=k_drop)
     st = assignment.coarse_stage(
         inter.y0, inter.y1, inter.cas0, inter.cas1, m0_d8, m1_d8, m0_l0, m1_l0, cfg, extra_patches=(gt.patches0, gt.patches1)
     )
     if cfg.assignment == "one_to_one":
         gt_valid, gt_target = one_to_one_targets(gt.coarse)
-        r = assignment.one_to_one_training_rows(st.scores, gt_valid, gt_target, m0_d8, m1_d8, k_rows, n_rows, cfg.one_to_one_threshold)
+        r = assignment.one_to_one_training_rows(
+            st.scores, gt_valid, gt_target, m0_d8, m1_d8, k_rows, n_rows, cfg.one_to_one_threshold, masked=masked
+        )
         st = st._replace(direction=r.direction)
     else:
-        r = assignment.training_rows(st, gt.coarse, m0_d8, m1_d8, k_rows, n_rows, cfg)
+        r = assignment.training_rows(st, gt.coarse, m0_d8, m1_d8, k_rows, n_rows, cfg, masked=masked)
     d1 = st.direction == 1
     cell0 = jnp.where(d1, r.partner, r.query)
     cell1 = jnp.where(d1, r.query, r.partner)
@@ -89,7 +125,8 @@ def pair_forward(model, f8_0, f2_0, f8_1, f2_1, mask0, mask1, gt: GroundTruth, k
         inter.cas0, inter.cas1, st.scores.p0, st.scores.p1, rows, has, sim=st.scores.sim,
         flows0=inter.flows0, flows1=inter.flows1, covisibility=cfg.interaction == "cfi", flow_weight=cfg.aspan_flow_weight,
     )  # fmt: skip
-    return PairOutputs(pred, st.direction, st.scale, overlap, r.num_proposals)
+    out = PairOutputs(pred, st.direction, st.scale, overlap, r.num_proposals)
+    return (out, PairDetails(inter, st, r, fine, pred)) if details else out
 
 
 def ground_truth_for(batch: dict, i_hw0, i_hw1, padding: str = "exclude"):
@@ -139,7 +176,17 @@ def check_batch(batch: dict):
             raise ValueError(f"batch['{k}'] must have shape {shape}, got {tuple(batch[k].shape)}")
 
 
-def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: bool = False, pair_offset=0):
+def training_loss(
+    model,
+    batch: dict,
+    key,
+    *,
+    padding: str = "exclude",
+    remat: bool = False,
+    pair_offset=0,
+    forced: ForcedDraws | None = None,
+    details: bool = False,
+):
     """Mean official loss over the pairs of `batch` in training mode, and per-pair diagnostics.
 
     model: `AdaMatcher` in training mode (`model.train()`: BatchNorm batch statistics are used
@@ -152,6 +199,8 @@ def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: b
     pair_offset: global index of this batch's first pair. Pair i draws its random numbers from
     fold_in(key, pair_offset + i), so a batch split over devices (shard_map / pmap) draws exactly
     what the whole batch draws on one device.
+    forced: recorded draws replacing the key's (`ForcedDraws`, teacher forcing); details: also
+    return each pair's intermediate results, aux['details'] (a list of `PairDetails`).
     Matmul precision: call under `jax.default_matmul_precision(model.cfg.precision)` (the training
     step does); setting it here would put NNX's BatchNorm update in another trace context.
     """
@@ -160,6 +209,7 @@ def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: b
     im1 = batch["image1"].astype(jnp.float32)
     B, H0, W0, _ = im0.shape
     _, H1, W1, _ = im1.shape
+    masked = "mask0" in batch or "mask1" in batch
     mask0 = batch.get("mask0", jnp.ones((B, H0, W0), bool)).astype(bool)
     mask1 = batch.get("mask1", jnp.ones((B, H1, W1), bool)).astype(bool)
     sc0 = batch.get("scale0", jnp.ones((B, 2), jnp.float32))
@@ -177,16 +227,22 @@ def training_loss(model, batch: dict, key, *, padding: str = "exclude", remat: b
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(pair_offset + jnp.arange(B))
     loss_fn = one_to_one_loss if model.cfg.assignment == "one_to_one" else adamatcher_loss
 
-    def one(xs):
+    def one(xs, f):
         a, b_, c_, d, m0, m1, s0, s1, gt, k = xs
-        out = pair_forward(model, a, b_, c_, d, m0, m1, gt, k, n_rows)
+        out = pair_forward(model, a, b_, c_, d, m0, m1, gt, k, n_rows, masked=masked, forced=f, details=details)
+        out, extra = out if details else (out, None)
         total, terms = loss_fn(out.loss, gt, m0[::8, ::8], m1[::8, ::8], s0, s1)
         diag = {"direction": out.direction, "scale": out.scale, "overlap": out.overlap, "num_proposals": out.num_proposals}
-        return total, terms, diag
+        return total, terms, diag, extra
 
     # Unrolled over the (small, per-device) batch: the reverse pass of lax.map / scan over the
     # pairs measured ~14x slower on CPU (tiny preset, 2 pairs: 7.0 s vs 0.5 s for the fine stage).
     body = jax.checkpoint(one) if remat else one
-    outs = [body(jax.tree.map(lambda x, i=i: x[i], (f8_0, f2_0, f8_1, f2_1, mask0, mask1, sc0, sc1, gts, keys))) for i in range(B)]
-    totals, terms, diag = jax.tree.map(lambda *x: jnp.stack(x), *outs)
-    return jnp.mean(totals), {"terms": terms, "ground_truth": (gts.num0, gts.num1), **diag}
+    pick = lambda t, i: jax.tree.map(lambda x: x[i], t)  # noqa: E731
+    xs = (f8_0, f2_0, f8_1, f2_1, mask0, mask1, sc0, sc1, gts, keys)
+    outs = [body(pick(xs, i), None if forced is None else pick(forced, i)) for i in range(B)]
+    totals, terms, diag = jax.tree.map(lambda *x: jnp.stack(x), *[o[:3] for o in outs])
+    aux = {"terms": terms, "ground_truth": (gts.num0, gts.num1), **diag}
+    if details:
+        aux["details"] = [o[3] for o in outs]
+    return jnp.mean(totals), aux
