@@ -222,8 +222,8 @@ def test_parameter_gradients_equal_official(run):
     measured <= 2e-3, TP), the total within 1e-2. A norm below 1e-6 of the total (the decoder's
     first self-attention, whose single query token makes it a constant; the heatmap bias a softmax
     ignores) is rounding noise in both codes: within 1e-6 of the total, absolute. A gradient path
-    the official graph does not have, or one it has and we stop, moves whole groups far beyond
-    these (a stop-gradient on the CAS head's attention, tried: the decoder's norms by 10-100 %)."""
+    the official graph does not have, or one it has and we stop, moves whole groups beyond these:
+    a stop-gradient on the CAS head's attention (tried) fails PZs with backbone norms 1-6 % off."""
     lz = run["lz"]
     ours = {torch_key(path): float(np.linalg.norm(np.asarray(v.get_value(), np.float64))) for path, v in nnx.to_flat_state(run["grads"])}
     names, norms = list(lz["grad.param_names"]), lz["grad.param_norms"]
