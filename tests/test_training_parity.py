@@ -215,8 +215,9 @@ def test_parameter_gradients_equal_official(run):
 
     The training-mode network of these fixtures is saturated (README section 3), and the gradients
     that pass the co-visibility branch (backbone trunk, stages 1-2, query decoder) are ill
-    conditioned: perturbing the input image by 1e-6 (a 4000th of a grey level) moves our PZ
-    gradient norms by up to 3.9e-2 and the total by 1.9 %. Ours differ from the official ones by
+    conditioned: perturbing the input image by 1e-8 (about a float32 rounding step) moves our PZ
+    gradient norms by up to 1.7e-3 and the total by 1.6e-3, by 1e-6 (a 4000th of a grey level) up
+    to 3.9e-2 and 1.9 %; every operation of ours rounds differently from torch's. Ours differ from the official ones by
     at most 7.1e-3 (PZ, decoder), the total by 6.3e-3 (PZ) and 6.0e-3 (TP), 5e-5 (PZs). Tolerances:
     1e-2 relative for those, 3e-3 for the parameters downstream of the branch (`DOWNSTREAM`,
     measured <= 2e-3, TP), the total within 1e-2. A norm below 1e-6 of the total (the decoder's
