@@ -125,7 +125,10 @@ def _rows_of(r):
 
 @pytest.mark.slow
 def test_discrete_decisions_equal_official(run):
-    """Co-visibility, training patches, proposals, direction, scale, window, sampled rows: exactly."""
+    """Co-visibility, training patches, proposals, direction, scale, window, sampled rows: exactly.
+    The prediction rows' query cells are replayed (the official draw indexes its own proposal list,
+    whose order our dense form does not have: `_forced` maps it to cells), so for them the test
+    checks the partners; the ground-truth pads go through our own rank -> match mapping."""
     lz, (det,) = run["lz"], run["aux"]["details"]
     st, rows = det.stage, det.rows
     for i in (0, 1):
@@ -170,6 +173,7 @@ def test_fine_outputs_equal_official(run):
     (det,) = run["aux"]["details"]
     _, _, _, rel, std = _rows_of(run)
     n = len(rel)
+    assert n == int(run["lz"]["sampling.n_train"]) > 0
     np.testing.assert_allclose(np.asarray(det.fine.rel)[:n], rel, atol=2.5e-4, rtol=0)
     np.testing.assert_allclose(np.asarray(det.fine.std)[:n], std, atol=2.5e-4, rtol=0)
 
@@ -249,7 +253,10 @@ def _rel(a, b):
 @pytest.mark.slow
 def test_gradients_at_the_loss_inputs_equal_official(run):
     """d loss / d (co-visibility scores, the L_M direction's softmax, the refined offsets) as the
-    official run recorded them, at our forward's values, compared as whole tensors.
+    official run recorded them, at our forward's values, compared as whole tensors. The softmax
+    gradient is taken through the dense formulation (`sim=None`); training's custom-VJP form from
+    the logits equals it, value and gradient (tests/test_supervision.py). Of the recorded positives
+    only 1 / 0 / 1 are non-zero here (P saturates at the clamp), so the norm carries that check.
 
     dL/dcas and dL/d offsets within 2e-2 and 1e-3 (measured <= 1.5e-4 except PZ's cas0, where four
     cells whose cas differs by up to 9e-4 carry gradients 1.4 % apart). dL/dP: the positives'
@@ -269,6 +276,7 @@ def test_gradients_at_the_loss_inputs_equal_official(run):
     np.testing.assert_allclose(g_p[idx[:, 0], idx[:, 1]], lz[key + "@pos_val"], rtol=2e-3, atol=1e-9)
     d = int(lz["coarse.fine_direction"])
     ref = lz[f"grad.relative_kpts{1 - d}from{d}_l2"]
+    assert len(ref) > 0 and np.abs(ref).max() > 0
     assert _rel(g_rel[: len(ref)], ref) <= 1e-3
 
 

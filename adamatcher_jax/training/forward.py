@@ -209,6 +209,7 @@ def training_loss(
     im1 = batch["image1"].astype(jnp.float32)
     B, H0, W0, _ = im0.shape
     _, H1, W1, _ = im1.shape
+    # the official row budget differs without masks (ScanNet's all-ones masks: equal sizes, same budget)
     masked = "mask0" in batch or "mask1" in batch
     mask0 = batch.get("mask0", jnp.ones((B, H0, W0), bool)).astype(bool)
     mask1 = batch.get("mask1", jnp.ones((B, H1, W1), bool)).astype(bool)
