@@ -45,8 +45,8 @@ def _batch(z):
 
 
 def _forced(lz, n_rows: int, n_layers: int, d: int) -> ForcedDraws:
-    """The official draws in the seam's layout: dropout call n is image n // 4, decoder layer
-    (n // 2) % 2, site n % 2 (self then cross attention); prediction rows read the query cell of
+    """The official draws in the seam's layout: dropout call n is image n // (2 * n_layers), decoder
+    layer (n // 2) % n_layers, site n % 2 (self then cross attention); prediction rows read the query cell of
     the sampled proposal (`coarse.train_proposals_j` indexed by the randint result), pad rows the
     rank among the direction's ground-truth matches."""
     assert int(lz["dropout.n_calls"]) == 2 * n_layers * 2
