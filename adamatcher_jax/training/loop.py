@@ -460,6 +460,17 @@ def _train(cfg, out, log, progress, stop_after, resume_step, divert, ck_holder) 
         _check_finite(hs_.params, f"the parameters at step {step}")
         ck.save(step, hs_, it.get_state(), cfg.to_dict())  # every process takes part; arrays are written once
 
+    def record(mf, line: dict, step: int, scalars: dict, prefix: str):
+        """One metrics.jsonl line (main process) and the same scalars in TensorBoard."""
+        if main:
+            with _writing(metrics_path):
+                mf.write(json.dumps(line) + "\n")
+                mf.flush()
+        if tb:
+            with _writing(tb.log_dir):
+                tb.scalars(step, scalars, prefix=prefix)
+                tb.flush()
+
     try:
         with open(metrics_path, "a") if main else contextlib.nullcontext() as mf:
             for s in range(start, end):
@@ -479,15 +490,8 @@ def _train(cfg, out, log, progress, stop_after, resume_step, divert, ck_holder) 
                     n = t.log_every if step % t.log_every == 0 else step - start
                     t_last = time.time()
                     rec = {"step": step, **m, "steps_per_s": n / dt, "pairs_per_s": n * t.batch_size / dt, "time": time.time()}
-                    if main:
-                        with _writing(metrics_path):
-                            mf.write(json.dumps(rec) + "\n")
-                            mf.flush()
+                    record(mf, rec, step, {k: v for k, v in rec.items() if k not in ("step", "time")}, "train/")
                     last = rec
-                    if tb:
-                        with _writing(tb.log_dir):
-                            tb.scalars(step, {k: v for k, v in rec.items() if k not in ("step", "time")}, prefix="train/")
-                            tb.flush()
                     if bar:
                         bar.update(step, f"loss {m['loss']:.4f} {rec['pairs_per_s']:.2f} pairs/s")
                     if m["nonfinite_total"] and main:
@@ -501,13 +505,7 @@ def _train(cfg, out, log, progress, stop_after, resume_step, divert, ck_holder) 
                     save(step)
                 if val_pairs is not None and main and (step % t.val_every == 0 or step == t.steps):
                     v = validate(graphdef, host_state(), val_pairs, threshold=t.val_threshold)
-                    with _writing(metrics_path):
-                        mf.write(json.dumps({"step": step, "val": v, "time": time.time()}) + "\n")
-                        mf.flush()
-                    if tb:
-                        with _writing(tb.log_dir):
-                            tb.scalars(step, v, prefix="val/")
-                            tb.flush()
+                    record(mf, {"step": step, "val": v, "time": time.time()}, step, v, "val/")
                     log(f"\nstep {step} validation: " + ", ".join(f"{k} {x:.3f}" for k, x in v.items()))
                 if stop is not None and stop.agreed(n_proc) and step < end:
                     if ck.latest_step() != step:

@@ -95,7 +95,7 @@ def _official_learning_rate(cfg: OptimConfig):
 
     def schedule(step):
         k = jnp.asarray(step)
-        held = base + jnp.minimum(k, W - 1) / W * abs(cfg.lr - base) if W > 0 else jnp.float32(cfg.lr)
+        held = base + jnp.minimum(k, W - 1) / W * (cfg.lr - base) if W > 0 else jnp.float32(cfg.lr)
         n = sum((k >= b).astype(jnp.int32) for b in bounds) if bounds else 0
         return held * jnp.float32(cfg.gamma) ** n
 
