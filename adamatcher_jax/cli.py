@@ -194,6 +194,8 @@ def cmd_reconstruct(args) -> int:
         sift=args.sift,
         merge_radius=args.merge_radius if args.merge_radius is not None else (1.0 if args.sift else 2.0),
         ply=not args.no_ply,
+        screen=args.screen,
+        **({} if args.min_inlier_ratio is None else {"min_inlier_ratio": args.min_inlier_ratio}),
     )
     try:
         summary = reconstruct(args.images, args.out_dir, settings, overwrite=args.overwrite, log=_say, progress=not args.no_progress)
@@ -468,7 +470,24 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("out_dir", help="output folder (refused if it holds other results, unless --overwrite; an interrupted run resumes)")
     r.add_argument("--weights", help=WEIGHTS_HELP)
     r.add_argument("--resize", type=_positive("--resize"), default=640, help="longest side of the model input (default 640)")
-    r.add_argument("--pairs", default="exhaustive", help="exhaustive (default), sequential:K, or a pairs file (two names per line)")
+    r.add_argument(
+        "--pairs",
+        default="exhaustive",
+        help="exhaustive (default), sequential:K, a pairs file (two names per line), "
+        "or covisible:K[:T] (exhaustive, screened by co-visibility)",
+    )
+    r.add_argument(
+        "--screen",
+        metavar="K[:T]",
+        help="screen the candidate pairs by the model's predicted co-visibility: "
+        "each image's K most co-visible partners with overlap >= T (default 0.1)",
+    )
+    r.add_argument(
+        "--min-inlier-ratio",
+        type=float,
+        default=None,
+        help="verified pairs need at least this fraction of their matches as inliers (default 0.15; docs/RECONSTRUCTION.md)",
+    )
     r.add_argument(
         "--camera", choices=["single", "per-image"], default="single", help="one camera for the folder (default) or one per image"
     )

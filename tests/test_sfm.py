@@ -3,6 +3,7 @@ image, COLMAP through pycolmap, hloc's files, the report, bad input, resume, two
 
 import json
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -309,6 +310,23 @@ def test_bad_input_gets_one_line_and_a_non_zero_exit(tmp_path):
         assert last.startswith("error: ") and msg in last and "Traceback" not in p.stderr, p.stderr[-800:]
     p = _cli(FOUNTAIN, tmp_path / "out2", "--pairs", "sequential:0")
     assert p.returncode == 1 and "K must be at least 1" in p.stderr and "Traceback" not in p.stderr
+    p = _cli(FOUNTAIN, tmp_path / "out4", "--pairs", "covisible:0")
+    assert (
+        p.returncode == 1
+        and "--pairs covisible:0: K must be at least 1" in p.stderr.strip().splitlines()[-1]
+        and "Traceback" not in p.stderr
+    )
+    for settings, msg in (
+        (Settings(pairs="covisible:11"), "--pairs covisible:11: K = 11 partners per image needs more than 11 images"),
+        (Settings(pairs="covisible"), "give K, as in covisible:5"),
+        (Settings(screen="3:1.5"), "--screen 3:1.5: the threshold T must be in [0, 1]"),
+        (Settings(pairs="covisible:3", screen="2"), "already screens by co-visibility"),
+        (Settings(pairs="covisible:3", sift=True), "not available with --sift"),
+        (Settings(min_inlier_ratio=1.5), "--min-inlier-ratio must be in [0, 1]"),
+    ):
+        with pytest.raises(ReconstructionError, match=re.escape(msg)):
+            reconstruct(FOUNTAIN, tmp_path / "out5", settings, log=lambda m: None, progress=False)
+    assert not (tmp_path / "out5").exists()  # refused before anything is written
     (tmp_path / "K.txt").write_text("1 0 0\n0 1\n")
     p = _cli(FOUNTAIN, tmp_path / "out3", "--intrinsics", tmp_path / "K.txt")
     assert p.returncode == 1 and "--intrinsics" in p.stderr and "Traceback" not in p.stderr

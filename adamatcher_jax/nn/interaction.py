@@ -104,6 +104,17 @@ class FeatureInteraction(nnx.Module):
         """x0 [L0, C], x1 [L1, C] (features + PE); hw = (h, w) of the 1/8 grids; m = [L] bool masks.
         key: PRNG key of the training-mode dropout in the query decoder (None = evaluation), or
         `attention.DropoutMasks` [2 images, decoder layers, 2 sites, ...] replaying recorded masks."""
+        x0, x1, fa0, fa1, q0, q1, x0_mid, x1_mid, hs0, hs1 = self._stages12(x0, x1, hw0, hw1, m0, m1, key)
+        y0, y1, fb0, fb1 = _self_cross(self.layers3, x0_mid, x1_mid, m0, m1, hw0, hw1)
+
+        cas0, logit0, att0 = self._cas(x0_mid, hs0, hw0, m0)
+        cas1, logit1, att1 = self._cas(x1_mid, hs1, hw1, m1)
+        return InteractionOutput(
+            y0, y1, cas0, cas1, x0_mid, x1_mid, hs0, hs1, q0, q1, logit0, logit1, att0, att1, x0, x1, _stack(fa0 + fb0), _stack(fa1 + fb1)
+        )
+
+    def _stages12(self, x0, x1, hw0, hw1, m0, m1, key):
+        """Stage 1 (self, cross), the co-visible query decoder and stage 2 (query <-> tokens)."""
         k0, k1 = split_key(key, 2)
         x0, x1, fa0, fa1 = _self_cross(self.layers1, x0, x1, m0, m1, hw0, hw1)
         pos = self.feature_embed[...]
@@ -115,13 +126,13 @@ class FeatureInteraction(nnx.Module):
         hs1 = enc2(q1, x0, None, m0)
         x1_mid = enc2(x1, q0, m1, None)
         hs0 = enc2(q0, x1, None, m1)
-        y0, y1, fb0, fb1 = _self_cross(self.layers3, x0_mid, x1_mid, m0, m1, hw0, hw1)
+        return x0, x1, fa0, fa1, q0, q1, x0_mid, x1_mid, hs0, hs1
 
-        cas0, logit0, att0 = self._cas(x0_mid, hs0, hw0, m0)
-        cas1, logit1, att1 = self._cas(x1_mid, hs1, hw1, m1)
-        return InteractionOutput(
-            y0, y1, cas0, cas1, x0_mid, x1_mid, hs0, hs1, q0, q1, logit0, logit1, att0, att1, x0, x1, _stack(fa0 + fb0), _stack(fa1 + fb1)
-        )
+    def covisibility(self, x0, x1, hw0, hw1, m0, m1):
+        """Only the co-visibility maps (cas0 [h0, w0], cas1 [h1, w1]) of `__call__` (evaluation
+        mode): the stages they depend on (1, the decoder, 2 and the CAS head), without stage 3."""
+        _, _, _, _, _, _, x0_mid, x1_mid, hs0, hs1 = self._stages12(x0, x1, hw0, hw1, m0, m1, None)
+        return self._cas(x0_mid, hs0, hw0, m0)[0], self._cas(x1_mid, hs1, hw1, m1)[0]
 
     def _cas(self, x_mid, hs, hw, mask):
         h, w = hw

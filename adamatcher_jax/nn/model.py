@@ -73,6 +73,23 @@ class AdaMatcher(nnx.Module):
         x1 = (f8_1 + sine_position_table(h1, w1, c)).reshape(h1 * w1, c)
         return self.feature_interaction(x0, x1, (h0, w0), (h1, w1), mask0_d8.reshape(-1), mask1_d8.reshape(-1), key)
 
+    def covisibility_features(self, f8_0, f8_1, mask0=None, mask1=None):
+        """The co-visibility maps of a pair from `image_features`' coarse features: (cas0
+        [H0/8, W0/8], cas1 [H1/8, W1/8]), each cell's probability of being seen in the other image,
+        as `__call__` computes them, at the cost of the interaction's first two stages (no stage 3,
+        assignment or refinement). mask0/1 [H, W] bool: the images' valid pixels (None = all).
+        Needs the co-visibility decoder (`interaction="cfi"`)."""
+        if not isinstance(self.feature_interaction, FeatureInteraction):
+            raise ValueError("covisibility needs a model with the co-visibility decoder (interaction='cfi'); this one predicts none")
+        h0, w0, c = f8_0.shape
+        h1, w1, _ = f8_1.shape
+        m0 = jnp.ones((h0, w0), bool) if mask0 is None else jnp.asarray(mask0, bool)[::8, ::8]
+        m1 = jnp.ones((h1, w1), bool) if mask1 is None else jnp.asarray(mask1, bool)[::8, ::8]
+        x0 = (f8_0 + sine_position_table(h0, w0, c)).reshape(h0 * w0, c)
+        x1 = (f8_1 + sine_position_table(h1, w1, c)).reshape(h1 * w1, c)
+        with jax.default_matmul_precision(self.cfg.precision):
+            return self.feature_interaction.covisibility(x0, x1, (h0, w0), (h1, w1), m0.reshape(-1), m1.reshape(-1))
+
     def refine_slots(self, feats, inter, coarse, slots, num, widths, *, differentiable=False, batch_axis=None):
         """The fine stage at inference: refine the selected slots (the first min(num, K) valid) in
         the window of the estimated scale (or the fixed one without scale alignment)."""

@@ -119,17 +119,60 @@ def write_database(
     return ids
 
 
-def verify(db_path: Path, pairs_path: Path) -> int:
-    """COLMAP's two-view geometric verification of the database's matches (RANSAC on E / F / H).
-    Returns the number of verified pairs."""
+def verify(db_path: Path, pairs_path: Path, *, seed: int = 0) -> int:
+    """COLMAP's two-view geometric verification of the database's matches (RANSAC on E / F / H,
+    seeded: the same matches give the same verified pairs). Returns the number of verified pairs."""
     pycolmap = require_pycolmap()
     opts = pycolmap.TwoViewGeometryOptions()
     opts.ransac.max_num_trials = 20000
+    opts.ransac.random_seed = seed
     opts.min_inlier_ratio = 0.1
     with pycolmap.ostream():
         pycolmap.verify_matches(db_path, pairs_path, options=opts)
     with pycolmap.Database.open(db_path) as db:
         return int(db.num_verified_image_pairs())
+
+
+# Inlier-ratio floor of the verification (`--min-inlier-ratio`). Chosen on the development data
+# (docs/RECONSTRUCTION.md, "Pairs that do not overlap"): on a folder mixing fountain-P11 and
+# Herz-Jesus-P8, the 6 cross-scene pairs that COLMAP's verification accepted kept 10.1-11.4 % of
+# their ~470-750 matches as inliers, against a median of 49 % for the pairs within one scene; the
+# floor drops the widest-baseline same-scene pairs (10.6-15 %) as well, which every scene
+# reconstructs without.
+MIN_INLIER_RATIO = 0.15
+
+
+def screen_verified(
+    db_path: Path, names_by_id: dict[int, str] | None = None, *, min_inlier_ratio: float = MIN_INLIER_RATIO
+) -> dict[str, dict]:
+    """After `verify`: drop every two-view geometry whose inliers are fewer than `min_inlier_ratio`
+    of the pair's matches (a dense matcher leaves enough chance inliers for a fundamental matrix
+    on a pair that does not overlap). Returns, per matched pair "name0 name1", its matches,
+    inliers, whether it stays verified and why not."""
+    pycolmap = require_pycolmap()
+    out = {}
+    with pycolmap.Database.open(db_path) as db:
+        names = names_by_id or {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, counts = db.read_all_matches()
+        n_matches = {pid: len(m) for pid, m in zip(pair_ids, counts)}
+        geo_ids, inliers = db.read_two_view_geometry_num_inliers()
+        n_inliers = dict(zip(geo_ids, inliers))
+        for pid, m in n_matches.items():
+            a, b = (names[i] for i in pycolmap.pair_id_to_image_pair(pid))
+            k = int(n_inliers.get(pid, 0))
+            rec = {"matches": int(m), "inliers": k, "verified": False}
+            if m == 0:
+                rec["why"] = "no matches"
+            elif k == 0:
+                rec["why"] = "COLMAP's two-view verification found no geometry"
+            elif k < min_inlier_ratio * m:
+                i, j = pycolmap.pair_id_to_image_pair(pid)
+                db.delete_two_view_geometry(i, j)
+                rec["why"] = f"inlier ratio {k / m:.3f} below {min_inlier_ratio} ({k} of {m} matches)"
+            else:
+                rec["verified"], rec["why"] = True, f"inlier ratio {k / m:.3f}"
+            out[f"{a} {b}"] = rec
+    return out
 
 
 def map_incremental(db_path: Path, image_dir: Path, out_dir: Path, *, refine_intrinsics: bool = True, seed: int = 0):

@@ -31,6 +31,8 @@ class Stats:
     backbone_seconds: float = 0.0
     pair_seconds: float = 0.0
     compile_seconds: float = 0.0
+    screened: int = 0
+    screen_seconds: float = 0.0
 
 
 class CollectionMatcher:
@@ -59,7 +61,11 @@ class CollectionMatcher:
         def pair(variables, f8_0, f2_0, f8_1, f2_1, mask0, mask1, scale0, scale1):
             return nnx.merge(graphdef, *variables).match_features(f8_0, f2_0, f8_1, f2_1, mask0, mask1, scale0, scale1, batch_axis="pairs")
 
+        def covisible(variables, f8_0, f8_1, mask0, mask1):
+            return nnx.merge(graphdef, *variables).covisibility_features(f8_0, f8_1, mask0, mask1)
+
         self._features = xla_options.jit(features)
+        self._covisible = xla_options.jit(jax.vmap(covisible, in_axes=(None, 0, 0, 0, 0)))
         self._pairs = xla_options.jit(jax.vmap(pair, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0), axis_name="pairs"))
         self._cache: collections.OrderedDict = collections.OrderedDict()
         self._cache_bytes, self._limit = 0, cache_bytes
@@ -120,6 +126,50 @@ class CollectionMatcher:
                     self.stats.pairs += 1
                     if on_result is not None:
                         on_result((a, b), r)
+        return out
+
+    def overlap(
+        self, pairs: list[tuple[str, str]], *, batch: int = 8, log=None, maps: dict | None = None
+    ) -> dict[tuple[str, str], tuple[float, float]]:
+        """The model's predicted overlap of each pair: (o0, o1), the mean co-visibility probability
+        over the valid 1/8 cells of image 0 (seen in image 1) and of image 1 (seen in image 0), from
+        the cached coarse features and the interaction's first two stages only
+        (`AdaMatcher.covisibility_features`); vmapped batches of `batch` pairs of equal sizes.
+        `maps`: a dict that receives each pair's co-visibility maps (cas0, cas1) [H/8, W/8]."""
+        if batch < 1:
+            raise ValueError(f"batch must be >= 1, got {batch}")
+        groups: dict = collections.OrderedDict()
+        for a, b in pairs:
+            groups.setdefault((self._prep(a).image.shape, self._prep(b).image.shape), []).append((a, b))
+        out, dev = {}, self.devices[0]
+        for g in groups.values():
+            for i in range(0, len(g), batch):
+                chunk = g[i : i + batch]
+                full = chunk + [chunk[-1]] * (batch - len(chunk))
+                p0, p1 = [self._prep(a) for a, _ in full], [self._prep(b) for _, b in full]
+                args = (
+                    jnp.stack([self.features(a, dev)[0] for a, _ in full]),
+                    jnp.stack([self.features(b, dev)[0] for _, b in full]),
+                    jax.device_put(np.stack([p.mask for p in p0]), dev),
+                    jax.device_put(np.stack([p.mask for p in p1]), dev),
+                )
+                key = ("overlap", tuple(a.shape for a in args), dev)
+                if key not in self._compiled:
+                    if log:
+                        h, w = p0[0].image.shape[:2]
+                        log(f"compiling the co-visibility screen for {h}x{w} pairs, batches of {batch} ...")
+                    t = time.perf_counter()
+                    self._compiled[key] = self._covisible.lower(self._vars_on[dev], *args).compile()
+                    self.stats.compile_seconds += time.perf_counter() - t
+                t = time.perf_counter()
+                cas0, cas1 = jax.device_get(self._compiled[key](self._vars_on[dev], *args))
+                self.stats.screen_seconds += time.perf_counter() - t
+                for j, pair in enumerate(chunk):
+                    v0, v1 = p0[j].mask[::8, ::8], p1[j].mask[::8, ::8]
+                    out[pair] = (float(cas0[j][v0].mean()), float(cas1[j][v1].mean()))
+                    if maps is not None:
+                        maps[pair] = (cas0[j], cas1[j])
+                    self.stats.screened += 1
         return out
 
     def _launch(self, chunk, batch, device, log):

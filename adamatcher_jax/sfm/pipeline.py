@@ -58,6 +58,11 @@ class Settings:
     merge_radius: float = 2.0  # model-input pixels (original pixels for --sift)
     ply: bool = True
     seed: int = 0
+    # co-visibility screening of the candidate pairs: "K" or "K:T" (each image's K most co-visible
+    # partners with a predicted overlap >= T; `screening.py`); `pairs="covisible:K[:T]"` is
+    # exhaustive candidates screened so
+    screen: str | None = None
+    min_inlier_ratio: float = colmap.MIN_INLIER_RATIO
     extras: dict = field(default_factory=dict)
 
 
@@ -206,11 +211,10 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
         colmap.require_pycolmap()
     except ImportError as e:
         raise ReconstructionError(str(e)) from None
+    if not 0.0 <= s.min_inlier_ratio <= 1.0:
+        raise ReconstructionError(f"--min-inlier-ratio must be in [0, 1], got {s.min_inlier_ratio}")
     names, skipped = list_images(images_dir, log)
-    try:
-        pairs = make_pairs(names, s.pairs)
-    except (ValueError, FileNotFoundError) as e:
-        raise ReconstructionError(str(e)) from None
+    screen, pairs = _candidate_pairs(names, s)
     intr = None
     if s.intrinsics:
         try:
@@ -238,9 +242,23 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
 
         multihost_utils.sync_global_devices("adamatcher-jax reconstruct: out dir ready")
     (out / "matches").mkdir(exist_ok=True)
+    seconds = {}
+    model_matcher = None
+    if not s.sift:
+        from .. import io
+        from ..convert import load_official
+        from .matching import CollectionMatcher
+
+        model_matcher = CollectionMatcher(load_official(wpath), lambda n: io.prepare(io.read_image(images_dir / n), s.resize, square=True))
+
+    # ---- screening: every process screens all candidates (cheap, deterministic) and keeps the same pairs
+    screening = None
+    if screen is not None:
+        t = time.perf_counter()
+        pairs, screening = screen_pairs(model_matcher, names, pairs, screen, log)
+        seconds["screening"] = time.perf_counter() - t
     if pid == 0:
         write_pairs(pairs, out / "pairs.txt")
-    seconds = {}
 
     # ---- matching: this process's share of the pairs not matched yet
     t = time.perf_counter()
@@ -268,12 +286,7 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
             m.match(todo, on_result=on_result)
             backbone_runs = m.backbone_runs
         else:
-            from .. import io
-            from ..convert import load_official
-            from .matching import CollectionMatcher
-
-            model = load_official(wpath)
-            cm = CollectionMatcher(model, lambda n: io.prepare(io.read_image(images_dir / n), s.resize, square=True))
+            cm = model_matcher
             cm.match(todo, batch=s.batch, log=log, on_result=on_result)
             backbone_runs = cm.stats.backbone_runs
             devices = len(cm.devices)
@@ -306,7 +319,12 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
     colmap.log_to(out)
     db = out / "database.db"
     colmap.write_database(db, images_dir, names, merged.keypoints, merged.matches, camera=s.camera, intrinsics=intr, sizes=sizes, log=log)
-    verified = colmap.verify(db, out / "pairs.txt")
+    colmap.verify(db, out / "pairs.txt", seed=s.seed)
+    verification = colmap.screen_verified(db, min_inlier_ratio=s.min_inlier_ratio)
+    verified = sum(v["verified"] for v in verification.values())
+    dropped = [k for k, v in verification.items() if v["why"].startswith("inlier ratio") and not v["verified"]]
+    if dropped:
+        log(f"verification: {len(dropped)} pair(s) below the inlier-ratio floor {s.min_inlier_ratio} dropped (summary.json lists them)")
     seconds["verification"] = time.perf_counter() - t
     t = time.perf_counter()
     if (out / "sparse").exists():
@@ -342,6 +360,8 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
         "images_skipped": skipped,
         "pairs": len(pairs),
         "pairs_verified": verified,
+        "screening": screening,
+        "verification": {"min_inlier_ratio": s.min_inlier_ratio, "dropped_below_ratio": len(dropped), "pairs": verification},
         "registered": stats["registered"],
         "unregistered": sorted(set(names) - set(cams)),
         "models": n_models,
@@ -369,6 +389,52 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
             f"the database and matches are kept in {out}"
         )
     return summary
+
+
+def _candidate_pairs(names: list[str], s: Settings):
+    """(screen or None, candidate pairs) from `--pairs` and `--screen`, with one-line errors."""
+    from .screening import parse_screen
+
+    spec, screen_spec = s.pairs, s.screen
+    if spec.startswith("covisible"):
+        if screen_spec:
+            raise ReconstructionError(f"--pairs {spec} already screens by co-visibility: drop --screen {screen_spec}")
+        _, _, screen_spec = spec.partition(":")
+        if not screen_spec:
+            raise ReconstructionError(f"--pairs {spec}: give K, as in covisible:5 (or covisible:5:0.1 with a threshold)")
+        spec = "exhaustive"
+    try:
+        label = f"--pairs {s.pairs}" if s.pairs.startswith("covisible") else f"--screen {screen_spec}"
+        screen = parse_screen(screen_spec, len(names), label) if screen_spec else None
+        pairs = make_pairs(names, spec)
+    except (ValueError, FileNotFoundError) as e:
+        raise ReconstructionError(str(e)) from None
+    if screen is not None and s.sift:
+        raise ReconstructionError("co-visibility screening needs the model's prediction: not available with --sift")
+    return screen, pairs
+
+
+def screen_pairs(matcher, names: list[str], candidates: list[tuple[str, str]], screen, log) -> tuple[list[tuple[str, str]], dict]:
+    """The screening stage: predicted overlaps of every candidate pair, then `screening.select`.
+    Returns the pairs to match and the report for `summary.json`."""
+    from .screening import select
+
+    t = time.perf_counter()
+    try:
+        overlaps = matcher.overlap(candidates, log=log)
+    except ValueError as e:  # a model without the co-visibility decoder
+        raise ReconstructionError(str(e)) from None
+    kept, report = select(names, overlaps, screen)
+    log(f"screening: {len(kept)} of {len(candidates)} pairs kept (each image's {screen.k} most co-visible, overlap >= {screen.threshold})")
+    return kept, {
+        "k": screen.k,
+        "threshold": screen.threshold,
+        "candidates": len(candidates),
+        "kept": len(kept),
+        "seconds": round(time.perf_counter() - t, 2),
+        "seconds_per_pair": round(matcher.stats.screen_seconds / max(matcher.stats.screened, 1), 4),
+        "pairs": report,
+    }
 
 
 def _size(path: Path) -> tuple[int, int]:
