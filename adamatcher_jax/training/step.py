@@ -175,6 +175,36 @@ def packed_pmean(tree, axis_name: str):
     return jax.tree.unflatten(treedef, out)
 
 
+class FlatParams:
+    """The parameter tree as one vector (under jit): `ravel` / `unravel` a tree of the parameters'
+    structure, `to_flat` / `from_flat` an optimizer state whose parameter-shaped subtrees (Adam's
+    moments, accumulated gradients) become such vectors and back. `ok`: every leaf has one dtype
+    (otherwise the caller keeps the tree)."""
+
+    def __init__(self, params):
+        leaves, self.treedef = jax.tree.flatten(params)
+        self.shapes = [jnp.shape(x) for x in leaves]
+        self.sizes = [int(np.prod(s, dtype=np.int64)) for s in self.shapes]
+        self.ok = len(leaves) > 0 and len({jnp.result_type(x) for x in leaves}) == 1
+        self.offsets = np.cumsum([0] + self.sizes)
+
+    def is_tree(self, node) -> bool:
+        return jax.tree.structure(node) == self.treedef
+
+    def ravel(self, tree):
+        return jnp.concatenate([jnp.ravel(x) for x in jax.tree.leaves(tree)])
+
+    def unravel(self, flat):
+        parts = [flat[a:b].reshape(s) for a, b, s in zip(self.offsets[:-1], self.offsets[1:], self.shapes)]
+        return jax.tree.unflatten(self.treedef, parts)
+
+    def to_flat(self, state):
+        return jax.tree.map(lambda n: self.ravel(n) if self.is_tree(n) else n, state, is_leaf=self.is_tree)
+
+    def from_flat(self, flat_state, like):
+        return jax.tree.map(lambda n, f: self.unravel(f) if self.is_tree(n) else f, like, flat_state, is_leaf=self.is_tree)
+
+
 def _path(path) -> str:
     return "/".join(map(str, path))
 
@@ -224,6 +254,7 @@ def make_train_step(
     padding: str = "exclude",
     remat: bool = False,
     trainable: tuple[str, ...] = (),
+    flat_update: bool = True,
 ):
     """Returns step(state, batch, key) -> (state, metrics). Pure; jit it (or shard_map / pmap it
     with `axis_name`). `key` is folded with the step so a resumed run draws the same numbers.
@@ -231,7 +262,15 @@ def make_train_step(
     `trainable` (path prefixes, `OptimConfig.trainable`): only those parameters are differentiated
     and updated, so the reverse pass skips everything the loss does not need for them (a frozen
     backbone costs no backward); frozen parameters keep their values exactly (no weight decay),
-    frozen BatchNorm layers use and keep their running statistics. Empty: train everything."""
+    frozen BatchNorm layers use and keep their running statistics. Empty: train everything.
+
+    `flat_update`: the optimizer computes on the parameters, gradients and its moments raveled
+    into one vector (`FlatParams`; the state keeps the tree layout, so checkpoints are the same
+    either way). The update of every element is the one of the per-leaf form (the global norm
+    only sums in another order, ~1 float32 rounding); the program has one fused update instead
+    of ~15 operations per leaf, which took a quarter of the tiny preset's compile time. A
+    transformation that needs the parameter tree (`optax.masked`, `optax.multi_transform`):
+    `flat_update=False`; parameters of mixed dtypes take the per-leaf form by themselves."""
     trainable = tuple(trainable)
 
     def step(state: TrainState, batch, key):
@@ -259,12 +298,21 @@ def make_train_step(
             _set_bn_axis(model, None)
             grads, loss, terms = packed_pmean((grads, loss, terms), axis_name)
         _, _, rest = nnx.split(model, nnx.Param, ...)
-        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        keep = None
         if trainable:  # no weight decay (nor any update) for frozen parameters
             trained = state.params.filter(_prefix_filter(trainable))
             keep = nnx.merge_state(jax.tree.map(lambda _: False, state.params), jax.tree.map(lambda _: True, trained))
-            updates = jax.tree.map(lambda u, k_: u if k_ else jnp.zeros_like(u), updates, keep)
-        params = optax.apply_updates(state.params, updates)
+        view = FlatParams(state.params) if flat_update else None
+        if view is not None and view.ok:
+            params0, grads, opt_state0 = view.ravel(state.params), view.ravel(grads), view.to_flat(state.opt_state)
+            if keep is not None:
+                keep = np.concatenate([np.full(n, k_, bool) for n, k_ in zip(view.sizes, jax.tree.leaves(keep))])
+        else:
+            view, params0, opt_state0 = None, state.params, state.opt_state
+        updates, opt_state = tx.update(grads, opt_state0, params0)
+        if keep is not None:
+            updates = jax.tree.map(lambda u, k_: jnp.where(k_, u, jnp.zeros_like(u)), updates, keep)
+        params = optax.apply_updates(params0, updates)
         # grads are already averaged, so grad_norm is the same on every device
         metrics = {"loss": loss, "grad_norm": _norm(grads), **terms}
         # a non-finite loss or gradient skips the update (parameters, optimizer and BatchNorm
@@ -272,8 +320,10 @@ def make_train_step(
         # counts `nonfinite` on the device and reads it at its log steps
         ok = jnp.isfinite(loss) & jnp.isfinite(metrics["grad_norm"])
         params, rest, opt_state = jax.tree.map(
-            lambda n, o: jnp.where(ok, n, o), (params, rest, opt_state), (state.params, state.rest, state.opt_state)
+            lambda n, o: jnp.where(ok, n, o), (params, rest, opt_state), (params0, state.rest, opt_state0)
         )
+        if view is not None:
+            params, opt_state = view.unravel(params), view.from_flat(opt_state, state.opt_state)
         metrics["nonfinite"] = 1.0 - ok.astype(jnp.float32)
         return TrainState(params, rest, opt_state, state.step + 1), metrics
 
