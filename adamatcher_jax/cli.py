@@ -195,6 +195,7 @@ def cmd_reconstruct(args) -> int:
         merge_radius=args.merge_radius if args.merge_radius is not None else (1.0 if args.sift else 2.0),
         ply=not args.no_ply,
         screen=args.screen,
+        mapper=args.mapper,
         **({} if args.min_inlier_ratio is None else {"min_inlier_ratio": args.min_inlier_ratio}),
     )
     try:
@@ -481,6 +482,9 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="K[:T]",
         help="screen the candidate pairs by the model's predicted co-visibility: "
         "each image's K most co-visible partners with overlap >= T (default 0.1)",
+    )
+    r.add_argument(
+        "--mapper", choices=["incremental", "global"], default="incremental", help="COLMAP's incremental (default) or global mapper"
     )
     r.add_argument(
         "--min-inlier-ratio",

@@ -1,18 +1,23 @@
 """Reconstruct the Strecha scenes of shared/data three ways through the same COLMAP mapper and score
 the camera poses against the ground truth.
 
-    python benchmarks/reconstruction.py [--scenes fountain-P11,Herz-Jesus-P8,entry-P10] [--weights W]
-        [--resize 640] [--methods ours,sift,colmap] [--out benchmarks/results/reconstruction]
+    python benchmarks/reconstruction.py [--scenes fountain-P11,Herz-Jesus-P8,entry-P10,fountain-P11+Herz-Jesus-P8]
+        [--weights W] [--resize 640] [--methods ours,ours-covisible:4,sift,colmap] [--out benchmarks/results/reconstruction]
 
 Methods: `ours` = `adamatcher-jax reconstruct` with the model (default: the bundled one) at its
-default settings; `sift` = the same command with `--sift` (OpenCV SIFT through this library's glue);
+default settings; `ours-covisible:K` = the same with `--pairs covisible:K` (co-visibility
+screening); `ours-global` = with `--mapper global`; `sift` = the same command with `--sift` (OpenCV SIFT through this library's glue);
 `colmap` = COLMAP's own pipeline through pycolmap (SIFT extraction, exhaustive matching with its
 verification, incremental mapping), what a user would run instead. Ground truth: absolute poses by
 chaining the consecutive pairs' `T_0to1` of `shared/data/pose/strecha/pairs.json`. Scores
 (`adamatcher_jax.sfm.evaluate`): images registered; camera-centre error after a similarity
 alignment, as a fraction of the scene's extent (median, max); relative-rotation error over all
 pairs of registered images (median, max, degrees); points, track length, reprojection error; wall
-time split into matching and mapping. Prints a Markdown table and writes JSON.
+time split into matching and mapping; pairs matched and verified.
+
+A scene "A+B" is a folder that mixes the images of scenes A and B (names prefixed by the scene):
+the right answer has no verified pair across the two, and each scene's cameras are scored in the
+model that holds most of its images. Prints a Markdown table and writes JSON.
 """
 
 from __future__ import annotations
@@ -46,51 +51,110 @@ def colmap_sift(images: Path, out: Path) -> dict:
     pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
     t_match = time.perf_counter() - t
     t = time.perf_counter()
-    rec, _ = colmap.map_incremental(db, images, out / "sparse")
+    rec, _ = colmap.map_images(db, images, out / "sparse")
     return {"rec": rec, "matching": t_match, "mapping": time.perf_counter() - t}
 
 
+def scene_folder(scene: str, out: Path) -> Path:
+    """The scene's image folder; for "A+B", a folder of links to the images of A and B named SCENE_NAME."""
+    parts = scene.split("+")
+    if len(parts) == 1:
+        return STRECHA / "images" / scene
+    d = out / f"images_{scene}"
+    d.mkdir(parents=True, exist_ok=True)
+    for sc in parts:
+        for f in sorted((STRECHA / "images" / sc).iterdir()):
+            link = d / f"{sc}_{f.name}"
+            if not link.exists():
+                link.symlink_to(f)
+    return d
+
+
+def _scene_of(name: str, parts: list[str]) -> str:
+    return name.rsplit("_", 1)[0] if len(parts) > 1 else parts[0]
+
+
+def verified_pairs(db_path: Path) -> list[tuple[str, str]]:
+    pycolmap = colmap.require_pycolmap()
+    with pycolmap.Database.open(db_path) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        ids, counts = db.read_two_view_geometry_num_inliers()
+        return [tuple(names[i] for i in pycolmap.pair_id_to_image_pair(pid)) for pid, k in zip(ids, counts) if k > 0]
+
+
 def run(scene: str, method: str, out: Path, a) -> dict:
-    images = STRECHA / "images" / scene
-    gt = evaluate.poses_from_relative(STRECHA / "pairs.json", scene)
-    d = out / f"{scene}_{method}"
+    import pycolmap
+
+    parts = scene.split("+")
+    images = scene_folder(scene, out)
+    gts = {sc: evaluate.poses_from_relative(STRECHA / "pairs.json", sc) for sc in parts}
+    d = out / f"{scene}_{method.replace(':', '-')}"
     if d.exists():
         shutil.rmtree(d)
     t0 = time.perf_counter()
+    screened = None
     if method == "colmap":
         r = colmap_sift(images, d)
-        rec, match_s, map_s = r["rec"], r["matching"], r["mapping"]
-        n_pairs = len(gt) * (len(gt) - 1) // 2
+        match_s, map_s = r["matching"], r["mapping"]
+        n_pairs = sum(len(g) for g in gts.values()) * (sum(len(g) for g in gts.values()) - 1) // 2
     else:
-        s = Settings(weights=a.weights, resize=a.resize, sift=method == "sift", merge_radius=1.0 if method == "sift" else 2.0)
+        opts = method.split("-")[1:]  # ours-covisible:K, ours-global, ours-covisible:K-global
+        pairs = next((o for o in opts if o.startswith("covisible")), "exhaustive")
+        mapper = "global" if "global" in opts else "incremental"
+        sift = method.startswith("sift")
+        s = Settings(weights=a.weights, resize=a.resize, sift=sift, merge_radius=1.0 if sift else 2.0, pairs=pairs, mapper=mapper)
         try:
             summary = reconstruct(images, d, s, log=lambda m: None, progress=False)
         except Exception as e:  # a reconstruction that registers nothing is a result here
             print(f"{scene} {method}: {e}", file=sys.stderr)
             summary = json.loads((d / "summary.json").read_text()) if (d / "summary.json").exists() else None
-        import pycolmap
-
-        rec = pycolmap.Reconstruction(str(d / "sparse" / "0")) if (d / "sparse" / "0").exists() else None
         sec = summary["seconds"] if summary else {}
-        match_s, map_s = sec.get("matching", 0.0), sec.get("verification", 0.0) + sec.get("mapping", 0.0) + sec.get("keypoints", 0.0)
+        match_s = sec.get("screening", 0.0) + sec.get("matching", 0.0)
+        map_s = sec.get("verification", 0.0) + sec.get("mapping", 0.0) + sec.get("keypoints", 0.0)
         n_pairs = summary["pairs"] if summary else 0
+        screened = (summary.get("screening") or {}).get("candidates") if summary else None
     total = time.perf_counter() - t0
-    cams = colmap.cameras(rec) if rec is not None else {}
-    err = evaluate.pose_errors(cams, gt)
-    stats = colmap.reconstruction_stats(rec)
-    return {
-        "scene": scene,
-        "method": method,
-        "images": len(gt),
-        "registered": err["registered"],
-        "rotation_error_deg": err.get("rotation_error_deg"),
-        "centre_error_fraction": err.get("centre_error_fraction"),
-        "points3D": stats["points3D"],
-        "mean_track_length": stats["mean_track_length"],
-        "mean_reprojection_error_px": stats["mean_reprojection_error"],
-        "seconds": {"matching": round(match_s, 1), "mapping": round(map_s, 1), "total": round(total, 1)},
-        "seconds_per_pair_matching": round(match_s / max(n_pairs, 1), 3),
-    }
+    verified = verified_pairs(d / "database.db") if (d / "database.db").exists() else []
+    cross = [p for p in verified if _scene_of(p[0], parts) != _scene_of(p[1], parts)]
+    models = [pycolmap.Reconstruction(str(m)) for m in sorted((d / "sparse").iterdir())] if (d / "sparse").exists() else []
+    per_scene = {}
+    for sc, gt in gts.items():
+        best, best_n = None, 0
+        for rec in models:
+            n = sum(_scene_of(im.name, parts) == sc for im in rec.images.values())
+            if n > best_n:
+                best, best_n = rec, n
+        cams = colmap.cameras(best) if best is not None else {}
+        if len(parts) > 1:
+            cams = {k.rsplit("_", 1)[1]: v for k, v in cams.items() if _scene_of(k, parts) == sc}
+        err = evaluate.pose_errors(cams, gt)
+        stats = colmap.reconstruction_stats(best)
+        per_scene[sc] = {
+            "registered": err["registered"],
+            "images": len(gt),
+            "rotation_error_deg": err.get("rotation_error_deg"),
+            "centre_error_fraction": err.get("centre_error_fraction"),
+            "points3D": stats["points3D"],
+            "mean_track_length": stats["mean_track_length"],
+            "mean_reprojection_error_px": stats["mean_reprojection_error"],
+        }
+    rows = []
+    for sc, r in per_scene.items():
+        rows.append(
+            {
+                "scene": scene if len(parts) == 1 else f"{scene} ({sc})",
+                "method": method,
+                **r,
+                "pairs_candidates": screened or n_pairs,
+                "pairs_matched": n_pairs,
+                "pairs_verified": len(verified),
+                "cross_scene_verified": len(cross) if len(parts) > 1 else None,
+                "models": len(models),
+                "seconds": {"matching": round(match_s, 1), "mapping": round(map_s, 1), "total": round(total, 1)},
+                "seconds_per_pair_matching": round(match_s / max(n_pairs, 1), 3),
+            }
+        )
+    return rows
 
 
 def table(rows) -> str:
@@ -98,15 +162,18 @@ def table(rows) -> str:
         return fmt.format(x[k]["median"]) + " / " + fmt.format(x[k]["max"]) if x.get(k) else "-"
 
     lines = [
-        "| scene | method | registered | rotation err. median / max (deg) | centre err. median / max (of extent) "
-        "| points | track length | reproj. err. (px) | matching s (s / pair) | mapping s | total s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| scene | method | pairs matched / candidates | verified (cross-scene) | models | registered | rotation err. median / max (deg) "
+        "| centre err. median / max (of extent) | points | reproj. err. (px) | matching s (s / pair) | mapping s | total s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         rep = f"{r['mean_reprojection_error_px']:.2f}" if r["mean_reprojection_error_px"] is not None else "-"
+        cross = f" ({r['cross_scene_verified']})" if r["cross_scene_verified"] is not None else ""
         lines.append(
-            f"| {r['scene']} | {r['method']} | {r['registered']} / {r['images']} | {f(r, 'rotation_error_deg', '{:.2f}')} | "
-            f"{f(r, 'centre_error_fraction', '{:.4f}')} | {r['points3D']} | {r['mean_track_length']:.2f} | {rep} | "
+            f"| {r['scene']} | {r['method']} | {r['pairs_matched']} / {r['pairs_candidates']} | "
+            f"{r['pairs_verified']}{cross} | {r['models']} | "
+            f"{r['registered']} / {r['images']} | {f(r, 'rotation_error_deg', '{:.2f}')} | "
+            f"{f(r, 'centre_error_fraction', '{:.4f}')} | {r['points3D']} | {rep} | "
             f"{r['seconds']['matching']} ({r['seconds_per_pair_matching']}) | {r['seconds']['mapping']} | {r['seconds']['total']} |"
         )
     return "\n".join(lines)
@@ -114,8 +181,8 @@ def table(rows) -> str:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--scenes", default="fountain-P11,Herz-Jesus-P8,entry-P10")
-    ap.add_argument("--methods", default="ours,sift,colmap")
+    ap.add_argument("--scenes", default="fountain-P11,Herz-Jesus-P8,entry-P10,fountain-P11+Herz-Jesus-P8")
+    ap.add_argument("--methods", default="ours,ours-covisible:4,sift,colmap")
     ap.add_argument("--weights", default=None, help="model weights (default: the bundled model)")
     ap.add_argument("--resize", type=int, default=Settings.resize)
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "reconstruction"))
@@ -125,8 +192,9 @@ def main(argv=None):
     rows = []
     for scene in a.scenes.split(","):
         for method in a.methods.split(","):
-            rows.append(run(scene, method, out, a))
-            print(table(rows[-1:]).splitlines()[-1], flush=True)
+            new = run(scene, method, out, a)
+            rows += new
+            print("\n".join(table(new).splitlines()[2:]), flush=True)
     md = table(rows)
     print("\n" + md)
     meta = {

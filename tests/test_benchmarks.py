@@ -229,32 +229,44 @@ def test_train_processes_commands_and_rate(tmp_path):
 def test_reconstruction_benchmark_scores_both_sift_pipelines(tmp_path, monkeypatch):
     """benchmarks/reconstruction.py on a three-image Strecha scene: COLMAP's own SIFT pipeline and
     OpenCV SIFT through the library's glue register every image with small pose errors, and the
-    table names both."""
+    table names both; a mixed folder "A+B" gets one row per scene, scored in its own model, with
+    the cross-scene verified pairs counted."""
     pytest.importorskip("pycolmap")
     from .conftest import DATA
 
     strecha = DATA / "pose" / "strecha"
     require(strecha)
-    names = ["0004.jpg", "0005.jpg", "0006.jpg"]
+    names = {"fountain-P11": ["0004.jpg", "0005.jpg", "0006.jpg"], "Herz-Jesus-P8": ["0002.jpg", "0003.jpg"]}
     root = tmp_path / "strecha"
-    (root / "images" / "fountain-P11").mkdir(parents=True)
-    for n in names:
-        (root / "images" / "fountain-P11" / n).symlink_to(strecha / "images" / "fountain-P11" / n)
-    rows = [r for r in json.loads((strecha / "pairs.json").read_text()) if r["scene"] == "fountain-P11"]
-    keep = [r for r in rows if r["image0"].split("/")[-1] in names[:2] and r["image1"].split("/")[-1] in names[1:] and r["frame_gap"] == 1]
+    keep = []
+    all_rows = json.loads((strecha / "pairs.json").read_text())
+    for scene, ns in names.items():
+        (root / "images" / scene).mkdir(parents=True)
+        for n in ns:
+            (root / "images" / scene / n).symlink_to(strecha / "images" / scene / n)
+        rows = [r for r in all_rows if r["scene"] == scene]
+        keep += [r for r in rows if r["image0"].split("/")[-1] in ns[:-1] and r["image1"].split("/")[-1] in ns[1:] and r["frame_gap"] == 1]
     (root / "pairs.json").write_text(json.dumps(keep))
     mod = _load("reconstruction")
     monkeypatch.setattr(mod, "STRECHA", root)
     out = tmp_path / "out"
     out.mkdir()
     a = type("A", (), {"weights": None, "resize": 256})()
-    rows = [mod.run("fountain-P11", m, out, a) for m in ("colmap", "sift")]
+    rows = [r for m in ("colmap", "sift") for r in mod.run("fountain-P11", m, out, a)]
     for r in rows:
-        assert r["registered"] == 3, r
+        assert r["registered"] == 3 and r["pairs_matched"] == 3 and r["cross_scene_verified"] is None, r
         assert r["rotation_error_deg"]["max"] < 2.0 and r["centre_error_fraction"]["max"] < 0.05, r
         assert r["seconds"]["total"] > 0 and r["points3D"] > 100
     md = mod.table(rows)
     assert "| fountain-P11 | colmap | 3 / 3 |" in md and "| fountain-P11 | sift | 3 / 3 |" in md
+    mixed = mod.run("fountain-P11+Herz-Jesus-P8", "sift", out, a)
+    assert [(r["scene"], r["images"], r["pairs_matched"]) for r in mixed] == [
+        ("fountain-P11+Herz-Jesus-P8 (fountain-P11)", 3, 10),
+        ("fountain-P11+Herz-Jesus-P8 (Herz-Jesus-P8)", 2, 10),
+    ]
+    assert mixed[0]["registered"] == 3 and isinstance(mixed[0]["cross_scene_verified"], int)
+    assert mixed[0]["pairs_verified"] >= 3 + mixed[0]["cross_scene_verified"]
+    assert "| fountain-P11+Herz-Jesus-P8 (fountain-P11) | sift | 10 / 10 |" in mod.table(mixed)
 
 
 @pytest.mark.slow

@@ -195,3 +195,37 @@ def test_mixed_folder_verifies_no_cross_scene_pair(tmp_path):
     old = colmap.screen_verified(out / "database.db", min_inlier_ratio=0.1)
     assert any(old[k]["verified"] for k in cross), "COLMAP alone rejected every cross-scene pair: the floor is untested here"
     assert any(cross[k]["why"].startswith("inlier ratio") for k in cross if old[k]["verified"])
+
+
+def test_cameras_that_disagree_with_their_verified_pairs_are_reported(tmp_path):
+    """`colmap.pair_support` on a database and a model: a camera whose verified pairs the model
+    does not triangulate (no common 3D point among their inliers) is suspicious; one whose pairs
+    it does is not."""
+    from types import SimpleNamespace
+
+    from adamatcher_jax.sfm import colmap
+
+    db_path = tmp_path / "database.db"
+    n_kp, m = 50, np.stack([np.arange(50), np.arange(50)], 1).astype(np.uint32)
+    with pycolmap.Database.open(db_path) as db:
+        cam = db.write_camera(pycolmap.Camera(model="SIMPLE_RADIAL", width=100, height=100, params=[100, 50, 50, 0]))
+        ids = [db.write_image(pycolmap.Image(name=f"{i}.jpg", camera_id=cam)) for i in range(5)]
+        for i, j in [(0, 1), (0, 2), (1, 2), (3, 0), (3, 1), (3, 2), (4, 0)]:
+            g = pycolmap.TwoViewGeometry()
+            g.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+            g.inlier_matches = m
+            db.write_two_view_geometry(ids[i], ids[j], g)
+
+    def image(k, point_ids):
+        pts = [SimpleNamespace(has_point3D=lambda p=p: p >= 0, point3D_id=p) for p in point_ids]
+        return SimpleNamespace(image_id=ids[k], name=f"{k}.jpg", points2D=pts)
+
+    # images 0, 1, 2 see points 0..49 at keypoints 0..49 (their pairs agree); image 3 is
+    # registered with its keypoints on other points (1000..); image 4 is not registered
+    rec = SimpleNamespace(images={ids[k]: image(k, range(n_kp)) for k in range(3)})
+    rec.images[ids[3]] = image(3, range(1000, 1000 + n_kp))
+    support = colmap.pair_support(rec, db_path)
+    assert support["0.jpg"] == {"pairs": 3, "supported": 2} and support["3.jpg"] == {"pairs": 3, "supported": 0}
+    assert "4.jpg" not in support
+    assert colmap.suspicious_cameras(support) == ["3.jpg"]
+    assert colmap.suspicious_cameras({"a": {"pairs": 2, "supported": 0}}) == []  # too few pairs to judge

@@ -175,21 +175,36 @@ def screen_verified(
     return out
 
 
-def map_incremental(db_path: Path, image_dir: Path, out_dir: Path, *, refine_intrinsics: bool = True, seed: int = 0):
-    """COLMAP's incremental mapper; returns the reconstruction with the most registered images (or
-    None) and writes it to `out_dir/0` (the other models, if any, to `out_dir/1`, ...)."""
+MAPPERS = ("incremental", "global")
+
+
+def map_images(
+    db_path: Path, image_dir: Path, out_dir: Path, *, refine_intrinsics: bool = True, seed: int = 0, mapper: str = "incremental"
+):
+    """COLMAP's incremental mapper (or, with mapper="global", its global pipeline: rotation
+    averaging and global positioning, GLOMAP); returns the reconstruction with the most registered
+    images (or None) and writes it to `out_dir/0` (the other models, if any, to `out_dir/1`, ...)."""
     pycolmap = require_pycolmap()
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.random_seed = seed
-    opts.num_threads = min(os.cpu_count() or 1, 16)
-    if not refine_intrinsics:
-        opts.ba_refine_focal_length = False
-        opts.ba_refine_principal_point = False
-        opts.ba_refine_extra_params = False
+    if mapper not in MAPPERS:
+        raise ValueError(f"mapper must be one of {', '.join(MAPPERS)}, got {mapper!r}")
     tmp = out_dir.parent / (out_dir.name + ".tmp")
     tmp.mkdir(parents=True, exist_ok=True)
-    with pycolmap.ostream():
-        recs = pycolmap.incremental_mapping(db_path, image_dir, tmp, options=opts)
+    threads = min(os.cpu_count() or 1, 16)
+    if mapper == "global":
+        gopts = pycolmap.GlobalPipelineOptions()
+        gopts.random_seed, gopts.num_threads = seed, threads
+        with pycolmap.ostream():
+            recs = pycolmap.global_mapping(db_path, image_dir, tmp, options=gopts)
+    else:
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.random_seed = seed
+        opts.num_threads = threads
+        if not refine_intrinsics:
+            opts.ba_refine_focal_length = False
+            opts.ba_refine_principal_point = False
+            opts.ba_refine_extra_params = False
+        with pycolmap.ostream():
+            recs = pycolmap.incremental_mapping(db_path, image_dir, tmp, options=opts)
     if not recs:
         return None, 0
     order = sorted(recs, key=lambda k: -recs[k].num_reg_images())
@@ -202,6 +217,47 @@ def map_incremental(db_path: Path, image_dir: Path, out_dir: Path, *, refine_int
 
     shutil.rmtree(tmp, ignore_errors=True)
     return recs[order[0]], len(recs)
+
+
+def pair_support(rec, db_path: Path, *, min_fraction: float = 0.1) -> dict[str, dict]:
+    """How well the model agrees with its verified pairs: for each registered image, its verified
+    pairs whose partner is registered too and how many of them the model supports (at least
+    `min_fraction` of the pair's inlier matches are observations of one common 3D point). A camera
+    placed wrongly (e.g. facing the opposite facade of a symmetric scene) triangulates little of
+    what its verified pairs matched. Returns name -> {"pairs": n, "supported": k}."""
+    pycolmap = require_pycolmap()
+    if rec is None:
+        return {}
+    reg = {im.image_id: im for im in rec.images.values()}
+    out = {im.name: {"pairs": 0, "supported": 0} for im in reg.values()}
+    with pycolmap.Database.open(db_path) as db:
+        pair_ids, geoms = db.read_two_view_geometries()
+        for pid, g in zip(pair_ids, geoms):
+            i, j = pycolmap.pair_id_to_image_pair(pid)
+            inl = np.asarray(g.inlier_matches)
+            if i not in reg or j not in reg or len(inl) == 0:
+                continue
+            p3_i = np.array([p.point3D_id if p.has_point3D() else -1 for p in reg[i].points2D], np.int64)
+            p3_j = np.array([p.point3D_id if p.has_point3D() else -2 for p in reg[j].points2D], np.int64)
+            ok = (inl[:, 0] < len(p3_i)) & (inl[:, 1] < len(p3_j))
+            common = int(np.sum(p3_i[inl[ok, 0]] == p3_j[inl[ok, 1]]))
+            supported = common >= max(1, min_fraction * len(inl))
+            for k in (i, j):
+                out[reg[k].name]["pairs"] += 1
+                out[reg[k].name]["supported"] += int(supported)
+    return out
+
+
+# A registered camera with at least this many verified pairs to other registered cameras, fewer
+# than half of which the model supports (`pair_support`), is reported as suspicious. On the
+# development data every camera of a right model has all its pairs supported; in a model that
+# merged fountain-P11 and Herz-Jesus-P8 through chance-inlier pairs, the 8 cameras of the wrongly
+# attached scene had 0-2 of their 7-9 pairs supported (docs/RECONSTRUCTION.md).
+SUSPICIOUS_MIN_PAIRS = 3
+
+
+def suspicious_cameras(support: dict[str, dict]) -> list[str]:
+    return sorted(n for n, v in support.items() if v["pairs"] >= SUSPICIOUS_MIN_PAIRS and v["supported"] < v["pairs"] / 2)
 
 
 def reconstruction_stats(rec) -> dict:

@@ -63,6 +63,7 @@ class Settings:
     # exhaustive candidates screened so
     screen: str | None = None
     min_inlier_ratio: float = colmap.MIN_INLIER_RATIO
+    mapper: str = "incremental"  # or "global" (COLMAP's global pipeline)
     extras: dict = field(default_factory=dict)
 
 
@@ -211,6 +212,8 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
         colmap.require_pycolmap()
     except ImportError as e:
         raise ReconstructionError(str(e)) from None
+    if s.mapper not in colmap.MAPPERS:
+        raise ReconstructionError(f"--mapper must be one of {', '.join(colmap.MAPPERS)}, got {s.mapper!r}")
     if not 0.0 <= s.min_inlier_ratio <= 1.0:
         raise ReconstructionError(f"--min-inlier-ratio must be in [0, 1], got {s.min_inlier_ratio}")
     names, skipped = list_images(images_dir, log)
@@ -329,10 +332,19 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
     t = time.perf_counter()
     if (out / "sparse").exists():
         shutil.rmtree(out / "sparse")
-    rec, n_models = colmap.map_incremental(db, images_dir, out / "sparse", refine_intrinsics=intr is None, seed=s.seed)
+    rec, n_models = colmap.map_images(db, images_dir, out / "sparse", refine_intrinsics=intr is None, seed=s.seed, mapper=s.mapper)
     if rec is not None and s.ply:
         rec.export_PLY(str(out / "points.ply"))
     seconds["mapping"] = time.perf_counter() - t
+    support = colmap.pair_support(rec, db)
+    suspicious = colmap.suspicious_cameras(support)
+    if suspicious:
+        log(
+            f"warning: {len(suspicious)} registered camera(s) disagree with most of their verified pairs "
+            f"(the model triangulates little of what those pairs matched): {', '.join(suspicious[:8])}"
+            + (" ..." if len(suspicious) > 8 else "")
+            + "; the poses may be wrong (e.g. a repeated or symmetric structure); summary.json lists them"
+        )
 
     # ---- hloc files
     t = time.perf_counter()
@@ -365,6 +377,8 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
         "registered": stats["registered"],
         "unregistered": sorted(set(names) - set(cams)),
         "models": n_models,
+        "status": "warning: cameras that disagree with their verified pairs" if suspicious else "ok",
+        "suspicious_cameras": {n: support[n] for n in suspicious},
         "points3D": stats["points3D"],
         "mean_track_length": stats["mean_track_length"],
         "mean_reprojection_error_px": stats["mean_reprojection_error"],
