@@ -211,6 +211,12 @@ def cmd_reconstruct(args) -> int:
         f"track length {summary['mean_track_length']:.2f}, reprojection error {summary['mean_reprojection_error_px']:.2f} px; "
         f"matching {sec['matching']:.1f} s, mapping {sec['mapping']:.1f} s -> {args.out_dir}/sparse/0"
     )
+    if summary.get("suspicious_cameras"):
+        n = len(summary["suspicious_cameras"])
+        print(
+            f"warning: {n} camera(s) disagree with their verified pairs; check the poses (summary.json: suspicious_cameras)",
+            file=sys.stderr,
+        )
     return 0
 
 

@@ -22,6 +22,9 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+TWO_PROCESS_TIMEOUT = 300  # s; a 4-step run takes ~40-90 s on the 2-core CI machine
+
+
 def _train(out, steps, *, processes=1, extra=()):
     """train.py on the smoke config with a global batch of 2 pairs: one process with 2 devices, or
     `processes` processes with 1 device each talking through jax.distributed on localhost."""
@@ -57,7 +60,13 @@ def _train(out, steps, *, processes=1, extra=()):
         )
         for i in range(processes)
     ]
-    outs = [p.communicate() for p in procs]
+    try:
+        outs = [p.communicate(timeout=TWO_PROCESS_TIMEOUT) for p in procs]
+    except subprocess.TimeoutExpired:  # a stuck collective: fail with what each process said, do not hang CI
+        for p in procs:
+            p.kill()
+        tails = [p.communicate()[1][-1500:] for p in procs]
+        pytest.fail(f"the {processes}-process run did not finish in {TWO_PROCESS_TIMEOUT} s; stderr tails: {tails}")
     for p, (_, e) in zip(procs, outs):
         assert p.returncode == 0, e[-3000:]
 

@@ -206,7 +206,8 @@ def test_cameras_that_disagree_with_their_verified_pairs_are_reported(tmp_path):
     from adamatcher_jax.sfm import colmap
 
     db_path = tmp_path / "database.db"
-    n_kp, m = 50, np.stack([np.arange(50), np.arange(50)], 1).astype(np.uint32)
+    # inlier k of a pair: keypoint k of the first image, keypoint k + 1 (mod 50) of the second
+    n_kp, m = 50, np.stack([np.arange(50), (np.arange(50) + 1) % 50], 1).astype(np.uint32)
     with pycolmap.Database.open(db_path) as db:
         cam = db.write_camera(pycolmap.Camera(model="SIMPLE_RADIAL", width=100, height=100, params=[100, 50, 50, 0]))
         ids = [db.write_image(pycolmap.Image(name=f"{i}.jpg", camera_id=cam)) for i in range(5)]
@@ -216,16 +217,53 @@ def test_cameras_that_disagree_with_their_verified_pairs_are_reported(tmp_path):
             g.inlier_matches = m
             db.write_two_view_geometry(ids[i], ids[j], g)
 
-    def image(k, point_ids):
+    def image(k, point_ids, has_pose=True):
         pts = [SimpleNamespace(has_point3D=lambda p=p: p >= 0, point3D_id=p) for p in point_ids]
-        return SimpleNamespace(image_id=ids[k], name=f"{k}.jpg", points2D=pts)
+        return SimpleNamespace(image_id=ids[k], name=f"{k}.jpg", points2D=pts, has_pose=has_pose)
 
-    # images 0, 1, 2 see points 0..49 at keypoints 0..49 (their pairs agree); image 3 is
-    # registered with its keypoints on other points (1000..); image 4 is not registered
-    rec = SimpleNamespace(images={ids[k]: image(k, range(n_kp)) for k in range(3)})
+    # image 0 sees point k at keypoint k, images 1 and 2 at keypoint k + 1: the pairs 0-1 and 0-2
+    # agree with the model (read in the stored column order: swapped, they would not), 1-2 does
+    # not; image 3 is registered with its keypoints on other points (1000..); image 4 is in the
+    # model without a pose. (3, 0), (3, 1), (3, 2) are written with the larger id first: COLMAP
+    # stores them inverted.
+    rec = SimpleNamespace(images={ids[0]: image(0, range(n_kp))})
+    for k in (1, 2):
+        rec.images[ids[k]] = image(k, [(q - 1) % n_kp for q in range(n_kp)])
     rec.images[ids[3]] = image(3, range(1000, 1000 + n_kp))
+    rec.images[ids[4]] = image(4, range(n_kp), has_pose=False)
     support = colmap.pair_support(rec, db_path)
     assert support["0.jpg"] == {"pairs": 3, "supported": 2} and support["3.jpg"] == {"pairs": 3, "supported": 0}
-    assert "4.jpg" not in support
-    assert colmap.suspicious_cameras(support) == ["3.jpg"]
+    assert support["1.jpg"] == {"pairs": 3, "supported": 1} and support["2.jpg"] == {"pairs": 3, "supported": 1}
+    assert "4.jpg" not in support  # no pose: not registered
+    assert colmap.suspicious_cameras(support) == ["1.jpg", "2.jpg", "3.jpg"]
     assert colmap.suspicious_cameras({"a": {"pairs": 2, "supported": 0}}) == []  # too few pairs to judge
+
+
+@pytest.mark.slow
+def test_an_interrupted_screened_run_resumes_with_the_pairs_it_screened(tmp_path):
+    """`--pairs covisible:K` writes screening.json; a resumed run reads its pairs back instead of
+    screening again (which, on another machine, could choose others and waste the matches)."""
+    from adamatcher_jax.sfm.pipeline import ReconstructionError, Settings, reconstruct
+
+    d = tmp_path / "three"
+    d.mkdir()
+    for f in ("0003", "0004", "0005"):
+        shutil.copy(require(STRECHA / "fountain-P11" / f"{f}.jpg"), d / f"{f}.jpg")
+    out, logs = tmp_path / "out", []
+    s = Settings(resize=256, pairs="covisible:1", ply=False)
+    first = reconstruct(d, out, s, log=logs.append, progress=False)
+    rep = json.loads((out / "screening.json").read_text())
+    assert rep == first["screening"] and rep["candidates"] == 3 and first["pairs"] == rep["kept"] >= 2
+    # the run "was interrupted" after screening: keep a different set of pairs in the file
+    for k in rep["pairs"]:
+        rep["pairs"][k]["kept"] = k == "0003.jpg 0005.jpg"
+    (out / "screening.json").write_text(json.dumps(rep))
+    (out / "summary.json").unlink()
+    shutil.rmtree(out / "matches")
+    logs.clear()
+    try:
+        reconstruct(d, out, s, log=logs.append, progress=False)
+    except ReconstructionError:  # one pair may register nothing: the pairs matched are what is checked
+        pass
+    assert (out / "pairs.txt").read_text() == "0003.jpg 0005.jpg\n"
+    assert any("read from" in m for m in logs) and sorted(p.name for p in (out / "matches").iterdir()) == ["0003.jpg__0005.jpg.npz"]

@@ -321,8 +321,10 @@ def test_bad_input_gets_one_line_and_a_non_zero_exit(tmp_path):
         (Settings(pairs="covisible"), "give K, as in covisible:5"),
         (Settings(screen="3:1.5"), "--screen 3:1.5: the threshold T must be in [0, 1]"),
         (Settings(pairs="covisible:3", screen="2"), "already screens by co-visibility"),
-        (Settings(pairs="covisible:3", sift=True), "not available with --sift"),
+        (Settings(pairs="covisible:3", sift=True), "--pairs covisible:3: co-visibility screening needs the model's prediction"),
         (Settings(min_inlier_ratio=1.5), "--min-inlier-ratio must be in [0, 1]"),
+        (Settings(mapper="bogus"), "--mapper must be one of incremental, global"),
+        (Settings(screen="3", sift=True), "--screen 3: co-visibility screening needs the model's prediction"),
     ):
         with pytest.raises(ReconstructionError, match=re.escape(msg)):
             reconstruct(FOUNTAIN, tmp_path / "out5", settings, log=lambda m: None, progress=False)

@@ -119,14 +119,16 @@ def write_database(
     return ids
 
 
-def verify(db_path: Path, pairs_path: Path, *, seed: int = 0) -> int:
+def verify(db_path: Path, pairs_path: Path, *, seed: int = 0, min_inlier_ratio: float = 0.1) -> int:
     """COLMAP's two-view geometric verification of the database's matches (RANSAC on E / F / H,
-    seeded: the same matches give the same verified pairs). Returns the number of verified pairs."""
+    seeded: the same matches give the same verified pairs), COLMAP's own inlier-ratio check at
+    min(0.1, `min_inlier_ratio`) (`screen_verified` applies the floor exactly afterwards).
+    Returns the number of pairs COLMAP stored a geometry for (rejected ones included)."""
     pycolmap = require_pycolmap()
     opts = pycolmap.TwoViewGeometryOptions()
     opts.ransac.max_num_trials = 20000
     opts.ransac.random_seed = seed
-    opts.min_inlier_ratio = 0.1
+    opts.min_inlier_ratio = min(0.1, min_inlier_ratio)
     with pycolmap.ostream():
         pycolmap.verify_matches(db_path, pairs_path, options=opts)
     with pycolmap.Database.open(db_path) as db:
@@ -193,6 +195,9 @@ def map_images(
     if mapper == "global":
         gopts = pycolmap.GlobalPipelineOptions()
         gopts.random_seed, gopts.num_threads = seed, threads
+        if not refine_intrinsics:
+            ba = gopts.mapper.bundle_adjustment
+            ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
         with pycolmap.ostream():
             recs = pycolmap.global_mapping(db_path, image_dir, tmp, options=gopts)
     else:
@@ -228,8 +233,15 @@ def pair_support(rec, db_path: Path, *, min_fraction: float = 0.1) -> dict[str, 
     pycolmap = require_pycolmap()
     if rec is None:
         return {}
-    reg = {im.image_id: im for im in rec.images.values()}
+    reg = {im.image_id: im for im in rec.images.values() if im.has_pose}
     out = {im.name: {"pairs": 0, "supported": 0} for im in reg.values()}
+    point_of: dict[int, np.ndarray] = {}  # image id -> the 3D point of each keypoint (-1: none)
+
+    def points(i):
+        if i not in point_of:
+            point_of[i] = np.array([p.point3D_id if p.has_point3D() else -1 for p in reg[i].points2D], np.int64)
+        return point_of[i]
+
     with pycolmap.Database.open(db_path) as db:
         pair_ids, geoms = db.read_two_view_geometries()
         for pid, g in zip(pair_ids, geoms):
@@ -237,10 +249,10 @@ def pair_support(rec, db_path: Path, *, min_fraction: float = 0.1) -> dict[str, 
             inl = np.asarray(g.inlier_matches)
             if i not in reg or j not in reg or len(inl) == 0:
                 continue
-            p3_i = np.array([p.point3D_id if p.has_point3D() else -1 for p in reg[i].points2D], np.int64)
-            p3_j = np.array([p.point3D_id if p.has_point3D() else -2 for p in reg[j].points2D], np.int64)
+            p3_i, p3_j = points(i), points(j)
             ok = (inl[:, 0] < len(p3_i)) & (inl[:, 1] < len(p3_j))
-            common = int(np.sum(p3_i[inl[ok, 0]] == p3_j[inl[ok, 1]]))
+            a, b = p3_i[inl[ok, 0]], p3_j[inl[ok, 1]]
+            common = int(np.sum((a == b) & (a >= 0)))
             supported = common >= max(1, min_fraction * len(inl))
             for k in (i, j):
                 out[reg[k].name]["pairs"] += 1

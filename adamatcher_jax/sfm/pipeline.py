@@ -7,7 +7,8 @@
 What lands in OUT_DIR (see `docs/RECONSTRUCTION.md`): `pairs.txt`, `matches/` (one .npz per
 matched pair: the resume state), `database.db` (COLMAP), `sparse/0` (the largest model;
 `sparse/1`, ... any others), `points.ply`, `features.h5` + `matches.h5` (hloc's layout),
-`summary.json`, `reconstruction.png` and `run.json` (the settings, to resume or refuse).
+`summary.json`, `reconstruction.png`, `run.json` (the settings, to resume or refuse) and, with
+co-visibility screening, `screening.json` (the screened pairs, read back on resume).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ OUR_FILES = (
     "summary.json",
     "reconstruction.png",
     "run.json",
+    "screening.json",
 )
 
 
@@ -254,11 +256,26 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
 
         model_matcher = CollectionMatcher(load_official(wpath), lambda n: io.prepare(io.read_image(images_dir / n), s.resize, square=True))
 
-    # ---- screening: every process screens all candidates (cheap, deterministic) and keeps the same pairs
+    # ---- screening: every process screens all candidates (cheap; ties broken by the candidates'
+    # order) and keeps the same pairs; a resumed run reads the pairs it screened before
     screening = None
     if screen is not None:
         t = time.perf_counter()
-        pairs, screening = screen_pairs(model_matcher, names, pairs, screen, log)
+        done = out / "screening.json"
+        previous = json.loads(done.read_text()) if done.exists() else None  # only this run's own (run.json matched)
+        if nproc > 1:
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices("adamatcher-jax reconstruct: screening read")
+        if previous is not None:
+            screening = previous
+            kept = {k for k, v in previous["pairs"].items() if v["kept"]}
+            pairs = [(a, b) for a, b in pairs if f"{a} {b}" in kept]
+            log(f"screening: {len(pairs)} of {previous['candidates']} pairs kept (read from {done})")
+        else:
+            pairs, screening = screen_pairs(model_matcher, names, pairs, screen, log)
+            if pid == 0:
+                done.write_text(json.dumps(screening, indent=1))
         seconds["screening"] = time.perf_counter() - t
     if pid == 0:
         write_pairs(pairs, out / "pairs.txt")
@@ -322,7 +339,7 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
     colmap.log_to(out)
     db = out / "database.db"
     colmap.write_database(db, images_dir, names, merged.keypoints, merged.matches, camera=s.camera, intrinsics=intr, sizes=sizes, log=log)
-    colmap.verify(db, out / "pairs.txt", seed=s.seed)
+    colmap.verify(db, out / "pairs.txt", seed=s.seed, min_inlier_ratio=s.min_inlier_ratio)
     verification = colmap.screen_verified(db, min_inlier_ratio=s.min_inlier_ratio)
     verified = sum(v["verified"] for v in verification.values())
     dropped = [k for k, v in verification.items() if v["why"].startswith("inlier ratio") and not v["verified"]]
@@ -405,26 +422,34 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
     return summary
 
 
+def _is_covisible_spec(spec: str) -> bool:
+    return spec == "covisible" or spec.startswith("covisible:")
+
+
 def _candidate_pairs(names: list[str], s: Settings):
     """(screen or None, candidate pairs) from `--pairs` and `--screen`, with one-line errors."""
     from .screening import parse_screen
 
     spec, screen_spec = s.pairs, s.screen
-    if spec.startswith("covisible"):
+    covisible = _is_covisible_spec(spec)
+    label = f"--pairs {s.pairs}" if covisible else f"--screen {screen_spec}"
+    if covisible:
         if screen_spec:
             raise ReconstructionError(f"--pairs {spec} already screens by co-visibility: drop --screen {screen_spec}")
         _, _, screen_spec = spec.partition(":")
         if not screen_spec:
             raise ReconstructionError(f"--pairs {spec}: give K, as in covisible:5 (or covisible:5:0.1 with a threshold)")
         spec = "exhaustive"
+    if screen_spec and s.sift:
+        raise ReconstructionError(f"{label}: co-visibility screening needs the model's prediction, not available with --sift")
     try:
-        label = f"--pairs {s.pairs}" if s.pairs.startswith("covisible") else f"--screen {screen_spec}"
         screen = parse_screen(screen_spec, len(names), label) if screen_spec else None
         pairs = make_pairs(names, spec)
     except (ValueError, FileNotFoundError) as e:
-        raise ReconstructionError(str(e)) from None
-    if screen is not None and s.sift:
-        raise ReconstructionError("co-visibility screening needs the model's prediction: not available with --sift")
+        msg = str(e)
+        if covisible and msg.startswith("--pairs exhaustive"):  # the candidates of covisible:K are all pairs
+            msg = msg.replace("--pairs exhaustive", label, 1)
+        raise ReconstructionError(msg) from None
     return screen, pairs
 
 
@@ -445,8 +470,10 @@ def screen_pairs(matcher, names: list[str], candidates: list[tuple[str, str]], s
         "threshold": screen.threshold,
         "candidates": len(candidates),
         "kept": len(kept),
-        "seconds": round(time.perf_counter() - t, 2),
-        "seconds_per_pair": round(matcher.stats.screen_seconds / max(matcher.stats.screened, 1), 4),
+        # the stage's wall time (with the backbone of every image and compilation) and the screen
+        # itself per pair (the interaction's first two stages, after the backbone)
+        "seconds_per_pair_all_in": round((time.perf_counter() - t) / max(len(candidates), 1), 4),
+        "seconds_per_pair_screen": round(matcher.stats.screen_seconds / max(matcher.stats.screened, 1), 4),
         "pairs": report,
     }
 

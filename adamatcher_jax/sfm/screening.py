@@ -7,9 +7,11 @@ only the interaction's first two stages per pair, a fraction of a full match). S
 
 * for each image, its K candidate partners of highest score whose score is at least the
   threshold (a pair is kept when either of its images picks it);
-* the edges of a maximum spanning forest of the candidates at or above the threshold, so that the
-  kept graph is connected wherever the candidates above the threshold connect it (an image whose
-  K best partners all lie on one side of the scene still links to the rest).
+* then, in decreasing score (Kruskal's order), each candidate at or above the threshold that joins
+  two parts the kept pairs leave apart: the joining edges of a maximum spanning forest, so that
+  the kept graph is connected wherever the candidates above the threshold connect it (at most
+  N - 1 more pairs for N images; an image whose K best partners all lie on one side of the
+  scene still links to the rest).
 
 The score of a pair is min(o0, o1): a pair overlaps only if each image sees part of the other.
 """
@@ -61,11 +63,12 @@ def pair_score(o: tuple[float, float]) -> float:
 def select(names: list[str], overlaps: dict[tuple[str, str], tuple[float, float]], screen: Screen) -> tuple[list[tuple[str, str]], dict]:
     """The screened pairs (in the candidates' order) and, per candidate, why it was kept or
     dropped: {"a b": {"overlap": [o0, o1], "kept": bool, "why": ...}}."""
+    order = {p: i for i, p in enumerate(overlaps)}  # ties: the candidates' order (deterministic in every process)
     score = {p: pair_score(o) for p, o in overlaps.items()}
-    above = {p for p, s in score.items() if s >= screen.threshold}
+    above = [p for p in overlaps if score[p] >= screen.threshold]
     kept, why = set(), {}
     for n in names:
-        mine = sorted((p for p in above if n in p), key=lambda p: -score[p])
+        mine = sorted((p for p in above if n in p), key=lambda p: (-score[p], order[p]))
         for p in mine[: screen.k]:
             kept.add(p)
             why.setdefault(p, f"among the {screen.k} most co-visible partners of {n}")
@@ -80,17 +83,17 @@ def select(names: list[str], overlaps: dict[tuple[str, str], tuple[float, float]
 
     for a, b in kept:
         parent[root(a)] = root(b)
-    for p in sorted(above - kept, key=lambda p: -score[p]):
+    for p in sorted((p for p in above if p not in kept), key=lambda p: (-score[p], order[p])):
         ra, rb = root(p[0]), root(p[1])
         if ra != rb:
             parent[ra] = rb
             kept.add(p)
-            why[p] = "joins two parts of the view graph (maximum spanning forest)"
+            why[p] = "joins two parts of the view graph (spanning forest)"
     report = {}
     for p, o in overlaps.items():
         if p in kept:
             r = why[p]
-        elif p in above:
+        elif score[p] >= screen.threshold:
             r = f"not among the {screen.k} most co-visible partners of either image"
         else:
             r = f"predicted overlap {score[p]:.3f} below the threshold {screen.threshold}"
