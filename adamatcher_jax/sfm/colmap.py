@@ -144,9 +144,7 @@ def verify(db_path: Path, pairs_path: Path, *, seed: int = 0, min_inlier_ratio: 
 MIN_INLIER_RATIO = 0.15
 
 
-def screen_verified(
-    db_path: Path, names_by_id: dict[int, str] | None = None, *, min_inlier_ratio: float = MIN_INLIER_RATIO
-) -> dict[str, dict]:
+def screen_verified(db_path: Path, *, min_inlier_ratio: float = MIN_INLIER_RATIO) -> dict[str, dict]:
     """After `verify`: drop every two-view geometry whose inliers are fewer than `min_inlier_ratio`
     of the pair's matches (a dense matcher leaves enough chance inliers for a fundamental matrix
     on a pair that does not overlap). Returns, per matched pair "name0 name1", its matches,
@@ -154,13 +152,14 @@ def screen_verified(
     pycolmap = require_pycolmap()
     out = {}
     with pycolmap.Database.open(db_path) as db:
-        names = names_by_id or {im.image_id: im.name for im in db.read_all_images()}
+        names = {im.image_id: im.name for im in db.read_all_images()}
         pair_ids, counts = db.read_all_matches()
         n_matches = {pid: len(m) for pid, m in zip(pair_ids, counts)}
         geo_ids, inliers = db.read_two_view_geometry_num_inliers()
         n_inliers = dict(zip(geo_ids, inliers))
         for pid, m in n_matches.items():
-            a, b = (names[i] for i in pycolmap.pair_id_to_image_pair(pid))
+            i, j = pycolmap.pair_id_to_image_pair(pid)
+            a, b = names[i], names[j]
             k = int(n_inliers.get(pid, 0))
             rec = {"matches": int(m), "inliers": k, "verified": False}
             if m == 0:
@@ -168,7 +167,6 @@ def screen_verified(
             elif k == 0:
                 rec["why"] = "COLMAP's two-view verification found no geometry"
             elif k < min_inlier_ratio * m:
-                i, j = pycolmap.pair_id_to_image_pair(pid)
                 db.delete_two_view_geometry(i, j)
                 rec["why"] = f"inlier ratio {k / m:.3f} below {min_inlier_ratio} ({k} of {m} matches)"
             else:

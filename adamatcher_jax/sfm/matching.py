@@ -101,17 +101,20 @@ class CollectionMatcher:
         return f
 
     # ------------------------------------------------------------ pairs
-    def match(self, pairs: list[tuple[str, str]], *, batch: int = 1, log=None, on_result=None) -> dict[tuple[str, str], MatchResult]:
-        """Match `pairs` [(name0, name1), ...]; `on_result(pair, result)` hears each as it is done
-        (to write it at once, so an interrupted run keeps its work)."""
+    def _chunks(self, pairs: list[tuple[str, str]], batch: int) -> list[list[tuple[str, str]]]:
+        """`pairs` grouped by input sizes (one compiled program per group), in chunks of `batch`."""
         if batch < 1:
             raise ValueError(f"batch must be >= 1, got {batch}")
         groups: dict = collections.OrderedDict()
         for a, b in pairs:
-            pa, pb = self._prep(a), self._prep(b)
-            groups.setdefault((pa.image.shape, pb.image.shape), []).append((a, b))
+            groups.setdefault((self._prep(a).image.shape, self._prep(b).image.shape), []).append((a, b))
+        return [g[i : i + batch] for g in groups.values() for i in range(0, len(g), batch)]
+
+    def match(self, pairs: list[tuple[str, str]], *, batch: int = 1, log=None, on_result=None) -> dict[tuple[str, str], MatchResult]:
+        """Match `pairs` [(name0, name1), ...]; `on_result(pair, result)` hears each as it is done
+        (to write it at once, so an interrupted run keeps its work)."""
         out = {}
-        chunks = [g[i : i + batch] for g in groups.values() for i in range(0, len(g), batch)]
+        chunks = self._chunks(pairs, batch)
         for k in range(0, len(chunks), len(self.devices)):
             launched = []
             for dev, chunk in zip(self.devices, chunks[k : k + len(self.devices)]):
@@ -136,40 +139,33 @@ class CollectionMatcher:
         the cached coarse features and the interaction's first two stages only
         (`AdaMatcher.covisibility_features`); vmapped batches of `batch` pairs of equal sizes.
         `maps`: a dict that receives each pair's co-visibility maps (cas0, cas1) [H/8, W/8]."""
-        if batch < 1:
-            raise ValueError(f"batch must be >= 1, got {batch}")
-        groups: dict = collections.OrderedDict()
-        for a, b in pairs:
-            groups.setdefault((self._prep(a).image.shape, self._prep(b).image.shape), []).append((a, b))
         out, dev = {}, self.devices[0]
-        for g in groups.values():
-            for i in range(0, len(g), batch):
-                chunk = g[i : i + batch]
-                full = chunk + [chunk[-1]] * (batch - len(chunk))
-                p0, p1 = [self._prep(a) for a, _ in full], [self._prep(b) for _, b in full]
-                args = (
-                    jnp.stack([self.features(a, dev)[0] for a, _ in full]),
-                    jnp.stack([self.features(b, dev)[0] for _, b in full]),
-                    jax.device_put(np.stack([p.mask for p in p0]), dev),
-                    jax.device_put(np.stack([p.mask for p in p1]), dev),
-                )
-                key = ("overlap", tuple(a.shape for a in args), dev)
-                if key not in self._compiled:
-                    if log:
-                        h, w = p0[0].image.shape[:2]
-                        log(f"compiling the co-visibility screen for {h}x{w} pairs, batches of {batch} ...")
-                    t = time.perf_counter()
-                    self._compiled[key] = self._covisible.lower(self._vars_on[dev], *args).compile()
-                    self.stats.compile_seconds += time.perf_counter() - t
+        for chunk in self._chunks(pairs, batch):
+            full = chunk + [chunk[-1]] * (batch - len(chunk))
+            p0, p1 = [self._prep(a) for a, _ in full], [self._prep(b) for _, b in full]
+            args = (
+                jnp.stack([self.features(a, dev)[0] for a, _ in full]),
+                jnp.stack([self.features(b, dev)[0] for _, b in full]),
+                jax.device_put(np.stack([p.mask for p in p0]), dev),
+                jax.device_put(np.stack([p.mask for p in p1]), dev),
+            )
+            key = ("overlap", tuple(a.shape for a in args), dev)
+            if key not in self._compiled:
+                if log:
+                    h, w = p0[0].image.shape[:2]
+                    log(f"compiling the co-visibility screen for {h}x{w} pairs, batches of {batch} ...")
                 t = time.perf_counter()
-                cas0, cas1 = jax.device_get(self._compiled[key](self._vars_on[dev], *args))
-                self.stats.screen_seconds += time.perf_counter() - t
-                for j, pair in enumerate(chunk):
-                    v0, v1 = p0[j].mask[::8, ::8], p1[j].mask[::8, ::8]
-                    out[pair] = (float(cas0[j][v0].mean()), float(cas1[j][v1].mean()))
-                    if maps is not None:
-                        maps[pair] = (cas0[j], cas1[j])
-                    self.stats.screened += 1
+                self._compiled[key] = self._covisible.lower(self._vars_on[dev], *args).compile()
+                self.stats.compile_seconds += time.perf_counter() - t
+            t = time.perf_counter()
+            cas0, cas1 = jax.device_get(self._compiled[key](self._vars_on[dev], *args))
+            self.stats.screen_seconds += time.perf_counter() - t
+            for j, pair in enumerate(chunk):
+                v0, v1 = p0[j].mask[::8, ::8], p1[j].mask[::8, ::8]
+                out[pair] = (float(cas0[j][v0].mean()), float(cas1[j][v1].mean()))
+                if maps is not None:
+                    maps[pair] = (cas0[j], cas1[j])
+                self.stats.screened += 1
         return out
 
     def _launch(self, chunk, batch, device, log):
