@@ -129,6 +129,88 @@ def load_official_into(model: AdaMatcher, state_dict: Mapping[str, np.ndarray], 
     return model
 
 
+# The attention of QuadTree-LoFTR (`QuadtreeAttention`, Tang et al.: `loftr_coarse.layers.{i}.attn`
+# in its checkpoints) -> an `EncoderLayer` with attention="quadtree": 1x1 convolutions without bias
+# for q, k, v, the output Linear with bias, and QTAttB's level logits (coarsest first).
+QUADTREE_ATTENTION = {
+    "q_proj.weight": "q_proj.kernel",
+    "k_proj.weight": "k_proj.kernel",
+    "v_proj.weight": "v_proj.kernel",
+    "proj.weight": "merge.kernel",
+    "proj.bias": "merge.bias",
+    "py_att.weight": "level_weights",
+}
+
+
+def _original_to_ours(w: np.ndarray, shape: tuple) -> np.ndarray:
+    """An original (PyTorch) weight in our layout `shape`: Linear [O, I] and 1x1 Conv1d / Conv2d
+    [O, I, 1(, 1)] -> [I, O], k x k conv OIHW -> HWIO, anything else as is."""
+    if len(shape) == 2 and w.ndim >= 2 and all(n == 1 for n in w.shape[2:]):
+        return w.reshape(w.shape[:2]).T
+    if len(shape) == 4 and w.ndim == 4:
+        return np.transpose(w, (2, 3, 1, 0))
+    return w
+
+
+def original_names(module: nnx.Module) -> dict[str, str]:
+    """{original key: our parameter path} for a module whose parameters are named after the
+    original's (`merge_f_0` for `merge_f.0`, `kernel` for `weight`, other leaves as they are):
+    the name table of `ASpanTransformer` and its parts (ASpanFormer's `loftr_coarse`)."""
+    out = {}
+    for path, _ in nnx.to_flat_state(nnx.state(module, nnx.Param)):
+        segs = [str(p) for p in path]
+        orig = []
+        for seg in segs[:-1]:
+            m = _SEQ.match(seg)
+            orig.append(f"{m.group(1)}.{m.group(2)}" if m else seg)
+        orig.append("weight" if segs[-1] == "kernel" else segs[-1])
+        out[".".join(orig)] = ".".join(segs)
+    return out
+
+
+def load_renamed(
+    module: nnx.Module,
+    state_dict: Mapping[str, np.ndarray],
+    table: Mapping[str, str],
+    *,
+    prefix: str = "",
+    source: str = "state dict",
+    constants: tuple[str, ...] = (),
+):
+    """Copy weights named as in another code base into `module` (in place): `table` maps each
+    original key (after `prefix`) to our parameter path (dots; `layers.0` for list items). Every
+    parameter of the table must be present with a convertible shape and every original key under
+    `prefix` must be in the table or end with one of `constants` (buffers the original stores
+    with its weights, e.g. ASpanFormer's `sample_offset`); otherwise one CheckpointError lists
+    the problems."""
+    flat = {".".join(map(str, p)): v for p, v in nnx.to_flat_state(nnx.state(module, nnx.Param))}
+    keys = {k[len(prefix) :] for k in state_dict if k.startswith(prefix) and not k.endswith(constants)}
+    missing = sorted(k for k in table if k not in keys)
+    unexpected = sorted(k for k in keys if k not in table)
+    unknown = sorted(v for v in table.values() if v not in flat)
+    wrong, vals = [], {}
+    for k, ours in table.items():
+        if k in keys and ours in flat:
+            w = _original_to_ours(np.asarray(state_dict[prefix + k], np.float64), tuple(flat[ours].shape))
+            if tuple(w.shape) != tuple(flat[ours].shape):
+                wrong.append(f"{prefix}{k}: {tuple(np.shape(state_dict[prefix + k]))} does not fit {ours} {tuple(flat[ours].shape)}")
+            vals[ours] = w
+    if missing or unexpected or unknown or wrong:
+        lines = [f"{source} does not fit the module:"]
+        for what, items in (
+            ("missing keys", missing),
+            ("unexpected keys", unexpected),
+            ("parameters the module lacks", unknown),
+            ("wrong shapes", wrong),
+        ):
+            if items:
+                lines.append(f"  {what} ({len(items)}): " + ", ".join(prefix + i if what.endswith("keys") else i for i in items[:20]))
+        raise CheckpointError("\n".join(lines))
+    for ours, w in vals.items():
+        flat[ours].set_value(jnp.asarray(w, flat[ours].dtype))
+    return module
+
+
 def export_official(model: AdaMatcher) -> dict[str, np.ndarray]:
     """Our parameters -> official state dict (numpy, float32; num_batches_tracked = 0)."""
     out: dict[str, np.ndarray] = {}

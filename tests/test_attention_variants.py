@@ -105,7 +105,7 @@ def _dense_quadtree(q, k, v, q_hw, kv_hw, qm, km, levels, weights):
         s = jnp.where(kml.reshape(-1)[None, None], s, -jnp.inf)
         msg = jnp.einsum("hls,shd->lhd", jax.nn.softmax(s, -1), vl.reshape(-1, *vl.shape[2:])).reshape(hq, wq, *ql.shape[2:])
         f = 2**lev
-        out = out + w[lev] * jnp.repeat(jnp.repeat(msg, f, 0), f, 1)
+        out = out + w[levels - 1 - lev] * jnp.repeat(jnp.repeat(msg, f, 0), f, 1)  # weights coarsest first
     h, w_ = q_hw
     return out[:h, :w_].reshape(h * w_, *q.shape[1:]) * jnp.asarray(qm)[:, None, None]
 

@@ -166,7 +166,41 @@ def test_strided_conv_forward_is_the_convolution_and_its_weight_gradient_matches
     from flax import nnx
 
     assert conv(3, 8, k, 2, rngs=nnx.Rngs(0)).conv_general_dilated is strided_conv
-    assert conv(3, 8, k, 1, rngs=nnx.Rngs(0)).conv_general_dilated is lax.conv_general_dilated
+
+
+@pytest.mark.parametrize("k,shape", [(3, (3, 9, 7, 5)), (3, (1, 1, 1, 4)), (5, (2, 8, 11, 3))])
+def test_same_conv_forward_is_the_convolution_and_its_weight_gradient_matches(k, shape):
+    """Stride-1 k x k convolutions (`layers.same_conv`, the 3x3 convolutions of the backbone, FPN,
+    CAS head and fine heatmap): forward and input gradient bitwise XLA's; the weight gradient from
+    the k^2 tap matmuls equals autodiff's to float32 rounding, on grids smaller than the kernel and
+    odd sizes; other paddings are passed through."""
+    from flax import nnx
+    from jax import lax
+
+    from adamatcher_jax.nn.layers import conv, same_conv
+
+    rng = np.random.default_rng(k + shape[0])
+    x = jnp.asarray(rng.normal(size=shape), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(k, k, shape[-1], 6)), jnp.float32)
+    dn = lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
+    p = k // 2
+    args = ((1, 1), ((p, p), (p, p)))
+
+    def f(cv):
+        return lambda x, w: jnp.sum(jnp.sin(cv(x, w, *args, dimension_numbers=dn, precision="highest")))
+
+    ref = lax.conv_general_dilated(x, w, *args, dimension_numbers=dn, precision="highest")
+    np.testing.assert_array_equal(same_conv(x, w, *args, dimension_numbers=dn, precision="highest"), ref)
+    gx, gw = jax.jit(jax.grad(f(same_conv), (0, 1)))(x, w)
+    rx, rw = jax.jit(jax.grad(f(lax.conv_general_dilated), (0, 1)))(x, w)
+    np.testing.assert_array_equal(gx, rx)
+    assert float(jnp.abs(rw).max()) > 0
+    np.testing.assert_allclose(gw, rw, rtol=0, atol=1e-5 * float(jnp.abs(rw).max()))
+    other = ((1, 1), ((p, p + 1), (p, p)))
+    np.testing.assert_array_equal(
+        same_conv(x, w, *other, dimension_numbers=dn), lax.conv_general_dilated(x, w, *other, dimension_numbers=dn)
+    )
+    assert conv(3, 8, k, 1, rngs=nnx.Rngs(0)).conv_general_dilated is same_conv
 
 
 def _group_norm_reference(x, scale, bias, groups, mask, eps=1e-5):

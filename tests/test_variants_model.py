@@ -59,7 +59,7 @@ def test_parameters_of_each_variant():
     base = names()
     assert names(attention="full") == base
     qt = names(attention="quadtree") - base
-    assert qt == {f"feature_interaction.layers{s}.{i}.level_weights" for s in (1, 3) for i in (0, 1)}
+    assert qt == {f"feature_interaction.layers{s}.{i}.{n}" for s in (1, 3) for i in (0, 1) for n in ("level_weights", "merge.bias")}
     asp = names(attention="aspan") - base
     assert {n for n in asp if "flow_head" in n} == {
         f"feature_interaction.layers{s}.1.flow_head_{j}.kernel" for s in (1, 3) for j in (0, 2)

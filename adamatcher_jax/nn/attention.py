@@ -137,14 +137,16 @@ class EncoderLayer(nnx.Module):
         self.q_proj = linear(d, d, rngs=rngs)
         self.k_proj = linear(d, d, rngs=rngs)
         self.v_proj = linear(d, d, rngs=rngs)
-        self.merge = linear(d, d, rngs=rngs)
+        # QuadTree's output projection has a bias (`QuadtreeAttention.proj`), the others none
+        self.merge = linear(d, d, bias=self.opts.kind == "quadtree", rngs=rngs)
         self.mlp_0 = linear(d, 2 * d, rngs=rngs)
         self.mlp_2 = linear(2 * d, d, rngs=rngs)
         self.pre_norm_q = layer_norm(d, rngs=rngs)
         self.pre_norm_kv = layer_norm(d, rngs=rngs)
         self.norm2 = layer_norm(d, rngs=rngs)
         if self.opts.kind == "quadtree":
-            self.level_weights = nnx.Param(jnp.zeros((len(self.opts.quadtree_topk) + 1,), jnp.float32))
+            # coarsest level first, N(0, 1) as the original's `torch.randn(scale)`
+            self.level_weights = nnx.Param(jax.random.normal(rngs.params(), (len(self.opts.quadtree_topk) + 1,), jnp.float32))
         if self.opts.kind == "aspan":
             self.local_merge = linear(d, d, rngs=rngs)
             if cross:
@@ -156,8 +158,14 @@ class EncoderLayer(nnx.Module):
 
     def step(self, x, source, x_mask=None, source_mask=None, *, short: bool = False, grids=None):
         """(updated x, raw flow-head output [L, 4] of an aspan cross layer, else None)."""
-        q = self.pre_norm_q(x)
-        kv = self.pre_norm_kv(source)
+        msg, raw = self.attend(self.pre_norm_q(x), self.pre_norm_kv(source), x_mask, source_mask, short=short, grids=grids)
+        x = x + msg
+        h = jax.nn.gelu(self.mlp_0(self.norm2(x)), approximate=False)
+        return x + self.mlp_2(h), raw
+
+    def attend(self, q, kv, x_mask=None, source_mask=None, *, short: bool = False, grids=None):
+        """The attention block on normalised tokens: projections, attention, output projection
+        (QuadTree's `QuadtreeAttention` module for `quadtree`). Returns (message [L, C], raw flow)."""
         qh, kh, vh = _heads(self.q_proj(q), self.nhead), _heads(self.k_proj(kv), self.nhead), _heads(self.v_proj(kv), self.nhead)
         kind, raw = self.opts.kind, None
         if kind in ("quadtree", "aspan") and grids is None:
@@ -186,9 +194,7 @@ class EncoderLayer(nnx.Module):
                 pool=o.aspan_pool, samples=o.aspan_samples, radius=o.aspan_radius, group=o.aspan_group,
             )  # fmt: skip
             msg = self.merge(_merge_heads(g)) + self.local_merge(_merge_heads(loc))
-        x = x + msg
-        h = jax.nn.gelu(self.mlp_0(self.norm2(x)), approximate=False)
-        return x + self.mlp_2(h), raw
+        return msg, raw
 
 
 class MultiHeadAttention(nnx.Module):

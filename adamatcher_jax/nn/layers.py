@@ -34,9 +34,11 @@ def compute_dtype(dtype):
 
 def conv(cin: int, cout: int, k: int, stride: int = 1, *, bias: bool = False, rngs: nnx.Rngs) -> nnx.Conv:
     """PyTorch-style Conv2d (symmetric zero padding k//2) on NHWC tensors; 1x1 convolutions run
-    as matmuls (`pointwise_conv`)."""
+    as matmuls (`pointwise_conv`), the weight gradients of the others through `strided_conv` /
+    `same_conv`."""
     p = k // 2
-    kw = {"conv_general_dilated": pointwise_conv} if k == 1 else {"conv_general_dilated": strided_conv} if stride == 2 else {}
+    fn = pointwise_conv if k == 1 else strided_conv if stride == 2 else same_conv if stride == 1 else None
+    kw = {"conv_general_dilated": fn} if fn is not None else {}
     return nnx.Conv(cin, cout, (k, k), strides=stride, padding=((p, p), (p, p)), use_bias=bias, dtype=_COMPUTE.get(), rngs=rngs, **kw)
 
 
@@ -131,6 +133,80 @@ def strided_conv(lhs, rhs, window_strides, padding, **kw):
     if lhs.ndim != 4 or rhs.shape[1] != k or k % 2 == 0 or tuple(window_strides) != (2, 2) or not sym or not _plain(kw):
         return lax.conv_general_dilated(lhs, rhs, window_strides, padding, **kw)
     return _stride2_conv(lhs, rhs, p, kw.get("precision"), kw.get("preferred_element_type"))
+
+
+def _taps_weight_grad(x, g, k: int, padding: int, precision, preferred_element_type):
+    """The weight gradient of a stride-1 k x k convolution (NHWC x HWIO, symmetric zero padding)
+    as k^2 matmuls. On the flattened padded input [N*Hp*Wp, C], tap (i, j) is the contiguous row
+    window starting at i*Wp + j, contracted over the rows with the output cotangent laid out on the
+    same padded grid (zeros outside the output, so no window row wraps into the next image row).
+    Returns [k, k, C, O]."""
+    n, h, w, o = g.shape
+    c = x.shape[-1]
+    hp, wp = h + 2 * padding, w + 2 * padding
+    xf = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0))).reshape(n * hp * wp, c)
+    rows = n * hp * wp - (k - 1) * (wp + 1)
+    gf = jnp.pad(g, ((0, 0), (0, hp - h), (0, wp - w), (0, 0))).reshape(n * hp * wp, o)[:rows]
+    dims = (((0,), (0,)), ((), ()))
+    taps = [
+        lax.dot_general(
+            lax.slice_in_dim(xf, i * wp + j, i * wp + j + rows),
+            gf,
+            dims,
+            precision=precision,
+            preferred_element_type=preferred_element_type,
+        )
+        for i in range(k)
+        for j in range(k)
+    ]
+    return jnp.stack(taps).reshape(k, k, c, o)
+
+
+def _same_direct(x, w, padding, precision, preferred_element_type):
+    return lax.conv_general_dilated(
+        x,
+        w,
+        (1, 1),
+        ((padding, padding), (padding, padding)),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        precision=precision,
+        preferred_element_type=preferred_element_type,
+    )
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _same_conv(x, w, padding, precision, preferred_element_type):
+    return _same_direct(x, w, padding, precision, preferred_element_type)
+
+
+def _same_conv_fwd(x, w, padding, precision, preferred_element_type):
+    return _same_conv(x, w, padding, precision, preferred_element_type), (x, w)
+
+
+def _same_conv_bwd(padding, precision, preferred_element_type, res, g):
+    x, w = res
+    _, vjp_x = jax.vjp(lambda x_: _same_direct(x_, w, padding, precision, preferred_element_type), x)  # XLA's own
+    dw = _taps_weight_grad(x, g, w.shape[0], padding, precision, preferred_element_type)
+    return vjp_x(g)[0], dw.astype(w.dtype)
+
+
+_same_conv.defvjp(_same_conv_fwd, _same_conv_bwd)
+
+
+def same_conv(lhs, rhs, window_strides, padding, **kw):
+    """`lax.conv_general_dilated` (same arguments) of a stride-1 k x k kernel (k odd, NHWC x HWIO,
+    padding k // 2): the same forward (XLA's convolution, bitwise) and input gradient, with the
+    weight gradient taken as k^2 tap matmuls (`_taps_weight_grad`). XLA CPU expresses that gradient
+    as a convolution whose window is the whole image; its YNNPACK kernel runs it far below the
+    machine's matmul rate when the batch is large and the image small: the fine heatmap conv of the
+    official model in training (384 windows of 25x25, 128 channels) took 7.0 s of an 18-20 s step,
+    the taps 0.4 s (docs/history/measurement_log.md, 2026-12-24). Other cases go to the convolution."""
+    k = rhs.shape[0]
+    p = k // 2
+    sym = not isinstance(padding, str) and all(tuple(q) == (p, p) for q in padding)
+    if lhs.ndim != 4 or rhs.shape[1] != k or k % 2 == 0 or tuple(window_strides) != (1, 1) or not sym or not _plain(kw):
+        return lax.conv_general_dilated(lhs, rhs, window_strides, padding, **kw)
+    return _same_conv(lhs, rhs, p, kw.get("precision"), kw.get("preferred_element_type"))
 
 
 def linear(cin: int, cout: int, *, bias: bool = False, rngs: nnx.Rngs) -> nnx.Linear:

@@ -5,7 +5,8 @@ At the coarsest level every query attends to every key (softmax). At each finer 
 attends only to the 4 children of each of the top-K keys its parent query selected at the level
 above (softmax over those 4K candidates), and selects its own top-K among them for the next level.
 The message of every level is upsampled to the finest grid (nearest) and the levels are combined
-with softmax-normalised weights (learned in the layer). K is fixed per level, so every shape is
+with softmax-normalised weights (learned in the layer; coarsest level first and initialised
+N(0, 1), as the original `QTAttB.weight`, so that QuadTree-LoFTR weights map one to one). K is fixed per level, so every shape is
 static; the selection is not differentiated (top-K indices), the scores and values are.
 
 Conventions: q [Lq, H, D] on a (hq, wq) row-major grid, k / v [Lk, H, D] on (hk, wk); masks [L]
@@ -67,16 +68,25 @@ def level_topk(topk: tuple[int, ...], n_keys: list[int]) -> list[int]:
 
 def quadtree_attention(q, k, v, q_hw, kv_hw, q_mask=None, kv_mask=None, *, topk=(16, 8), level_weights=None):
     """QuadTree-B attention. topk: keys kept per level, coarsest first (len + 1 levels; the
-    official LoFTR setting is (16, 8) with 3 levels). level_weights [levels] (finest first):
-    logits of the level combination (None: equal weights). Returns [..., Lq, H, D]."""
+    official LoFTR setting is (16, 8) with 3 levels). level_weights [levels], coarsest level first
+    as the original's `QTAttB.weight`: logits of the level combination (None: equal weights).
+    Returns [..., Lq, H, D]."""
+    return quadtree_levels(q, k, v, q_hw, kv_hw, q_mask, kv_mask, topk=topk, level_weights=level_weights)[0]
+
+
+def quadtree_levels(q, k, v, q_hw, kv_hw, q_mask=None, kv_mask=None, *, topk=(16, 8), level_weights=None):
+    """`quadtree_attention` with its intermediates: (output [..., Lq, H, D], the level messages
+    coarsest first [..., h_l, w_l, H, D] on the padded grids, and the top-K selections of the
+    selecting levels, coarsest first, [..., H, L_l, K_l]: for each query of level l the keys it
+    keeps, as flat raster indices into level l's (padded) key grid)."""
     if q.ndim > 3:
         lead = q.shape[:-3]
-        fn = lambda *a: quadtree_attention(*a[:3], q_hw, kv_hw, *a[3:], topk=topk, level_weights=level_weights)  # noqa: E731
+        fn = lambda *a: quadtree_levels(*a[:3], q_hw, kv_hw, *a[3:], topk=topk, level_weights=level_weights)  # noqa: E731
         flat = lambda x: None if x is None else x.reshape(-1, *x.shape[len(lead) :])  # noqa: E731
         out = jax.vmap(fn, in_axes=(0, 0, 0, None if q_mask is None else 0, None if kv_mask is None else 0))(
             flat(q), flat(k), flat(v), flat(q_mask), flat(kv_mask)
         )
-        return out.reshape(*lead, *out.shape[1:])
+        return jax.tree.map(lambda x: x.reshape(*lead, *x.shape[1:]), out)
     levels = len(topk) + 1
     mult = 2 ** (levels - 1)
     (hq, wq), (hk, wk) = q_hw, kv_hw
@@ -92,7 +102,7 @@ def quadtree_attention(q, k, v, q_hw, kv_hw, q_mask=None, kv_mask=None, *, topk=
     n_keys = [x.shape[0] * x.shape[1] for x, _ in kp]
     ks = level_topk(tuple(topk), n_keys)
 
-    messages = []
+    messages, selected = [], []
     idx = None  # [H, Lq_level, K] key indices at the level above
     for lev in range(levels - 1, -1, -1):
         (ql, _), (kvl, kml) = qp[lev], kp[lev]
@@ -128,14 +138,15 @@ def quadtree_attention(q, k, v, q_hw, kv_hw, q_mask=None, kv_mask=None, *, topk=
             kk_ = ks[levels - 1 - lev]
             _, top = lax.top_k(lax.stop_gradient(a), kk_)  # [H, L, K] positions among the candidates
             idx = top if cand is None else jnp.take_along_axis(cand, top, axis=-1)
+            selected.append(idx)
 
     w = jnp.full((levels,), 1.0 / levels, q.dtype) if level_weights is None else jax.nn.softmax(level_weights).astype(q.dtype)
     out = 0.0
-    for j, msg in enumerate(reversed(messages)):  # finest first
-        f = 2**j
+    for i, msg in enumerate(messages):  # coarsest first, as the weights
+        f = 2 ** (levels - 1 - i)
         up = jnp.repeat(jnp.repeat(msg, f, axis=0), f, axis=1) if f > 1 else msg
-        out = out + w[j] * up
+        out = out + w[i] * up
     out = out[:hq, :wq].reshape(hq * wq, nh, d)
     if q_mask is not None:
         out = out * q_mask[:, None, None].astype(out.dtype)
-    return out
+    return out, messages, selected
