@@ -36,11 +36,17 @@ class AdaMatcherConfig:
     # ablation's baseline row; no co-visibility loss terms)
     interaction: str = "cfi"
     quadtree_topk: tuple[int, ...] = (16, 8)  # keys kept per pyramid level, coarsest first (levels = len + 1)
-    aspan_pool: int = 4  # global attention at 1/pool of the 1/8 grid
-    aspan_samples: int = 8  # local window: samples x samples bilinear samples
-    aspan_radius: float = 5.0  # sigma = radius * exp(log_var / 2) cells (ASpanFormer's radius_scale)
-    aspan_group: int = 2  # group x group queries share one window
-    # weight of the flow loss (per cross layer, summed): the released ASpanFormer code applies its
+    # ASpanFormer (`nn.aspanformer`): global attention at 1/ds of the 1/8 grid with
+    # ds = int(side / aspan_coarsest) per axis (its COARSEST_LEVEL; the largest divisor of the side
+    # not above it where it does not divide, and at least 1); each 2x2 query block reads
+    # aspan_samples^2 samples around its flow, spread by sigma = radius * exp(log_var / 2) cells
+    aspan_coarsest: tuple[int, int] = (26, 26)
+    aspan_samples: int = 8
+    aspan_radius: float = 5.0  # ASpanFormer's radius_scale
+    # "fixed": local-level messages written back to their own cells; "released": in the 2x2-block
+    # order the released code leaves them in (reproduces its outputs)
+    aspan_block_order: str = "fixed"
+    # weight of the flow loss (per span layer, summed): the released ASpanFormer code applies its
     # FLOW_WEIGHT 0.1 twice (in the worker and on the sum), 0.01 in effect
     aspan_flow_weight: float = 0.01
     # --- coarse adaptive assignment (spec section 8) ---
@@ -104,12 +110,12 @@ class AdaMatcherConfig:
         topk = tuple(self.quadtree_topk)
         if not topk or any(not isinstance(k, int) or k < 1 for k in topk):
             raise ValueError(f"quadtree_topk must be whole numbers >= 1 (coarsest level first), got {self.quadtree_topk!r}")
-        if self.aspan_pool not in (1, 2, 4) or self.aspan_group not in (1, 2, 4):
-            raise ValueError(
-                f"aspan_pool and aspan_group must be 1, 2 or 4 (they divide every 1/8 grid), got {self.aspan_pool}, {self.aspan_group}"
-            )
         if self.aspan_samples < 1:
             raise ValueError(f"aspan_samples must be >= 1, got {self.aspan_samples}")
+        if len(tuple(self.aspan_coarsest)) != 2 or any(not isinstance(c, int) or c < 1 for c in self.aspan_coarsest):
+            raise ValueError(f"aspan_coarsest must be two whole numbers >= 1 (rows, columns), got {self.aspan_coarsest!r}")
+        if self.aspan_block_order not in ("fixed", "released"):
+            raise ValueError(f"aspan_block_order must be 'fixed' or 'released', got {self.aspan_block_order!r}")
         for name in ("max_matches", "fine_chunk"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a whole number >= 1, got {getattr(self, name)!r}")
@@ -118,9 +124,13 @@ class AdaMatcherConfig:
     def attention_options(self):
         from .nn.attention import AttentionOptions
 
-        return AttentionOptions(
-            self.attention, tuple(self.quadtree_topk), self.aspan_pool, self.aspan_samples, float(self.aspan_radius), self.aspan_group
-        )
+        return AttentionOptions(self.attention, tuple(self.quadtree_topk))
+
+    @property
+    def aspan_options(self):
+        from .nn.aspanformer import ASpanOptions
+
+        return ASpanOptions((2, int(self.aspan_samples)), float(self.aspan_radius), self.aspan_block_order, tuple(self.aspan_coarsest))
 
     @property
     def cas_hidden(self) -> int:
@@ -136,6 +146,11 @@ class AdaMatcherConfig:
     def from_dict(cls, d: dict[str, Any]) -> AdaMatcherConfig:
         names = {f.name: f for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - set(names))
+        if {"aspan_pool", "aspan_group"} & set(unknown):
+            raise ValueError(
+                "this config is of the earlier 'aspan' attention (aspan_pool / aspan_group), whose layers differ from "
+                "ASpanFormer's; 'aspan' now computes what ASpanFormer's released code does and those weights do not load"
+            )
         if unknown:
             raise ValueError(f"unknown AdaMatcherConfig keys: {unknown}")
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}

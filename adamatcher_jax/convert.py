@@ -211,6 +211,29 @@ def load_renamed(
     return module
 
 
+def load_aspanformer(model: AdaMatcher, state_dict: Mapping[str, np.ndarray], *, source: str = "ASpanFormer state dict") -> AdaMatcher:
+    """ASpanFormer's coarse transformer (`loftr_coarse.*` of its released checkpoints, also under
+    Lightning's `matcher.` prefix) into a model with interaction="loftr", attention="aspan" (in
+    place; the other parts keep their weights). Names follow `original_names`; the constant
+    `sample_offset` buffers are checked, not loaded."""
+    from .nn.aspanformer import _sample_offsets
+
+    inter = getattr(model, "feature_interaction", None)
+    if getattr(inter, "aspan", None) is None or not hasattr(inter, "transformer"):
+        raise ValueError("load_aspanformer needs a model with interaction='loftr' and attention='aspan'")
+    sd = {k[len("matcher.") :] if k.startswith("matcher.") else k: v for k, v in state_dict.items()}
+    prefix = "loftr_coarse."
+    if not any(k.startswith(prefix) for k in sd):
+        raise CheckpointError(f"{source} has no '{prefix}*' keys (ASpanFormer's coarse transformer)")
+    want = np.asarray(_sample_offsets(inter.aspan.nsample[1]))
+    for k, v in sd.items():
+        if k.startswith(prefix) and k.endswith("sample_offset") and not np.array_equal(np.asarray(v), want):
+            raise CheckpointError(f"{source}: {k} is not the {inter.aspan.nsample[1]}x{inter.aspan.nsample[1]} sample grid of this config")
+    return load_renamed(
+        inter.transformer, sd, original_names(inter.transformer), prefix=prefix, source=source, constants=("sample_offset",)
+    )
+
+
 def export_official(model: AdaMatcher) -> dict[str, np.ndarray]:
     """Our parameters -> official state dict (numpy, float32; num_batches_tracked = 0)."""
     out: dict[str, np.ndarray] = {}

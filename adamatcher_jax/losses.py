@@ -318,17 +318,18 @@ def _pair_loss(pred: LossInputs, gt: GroundTruth, masks, scales, matching, *, ga
 
 
 def flow_terms(flows0, flows1, gt: GroundTruth, hw0, hw1):
-    """ASpanFormer's flow loss summed over the cross layers, each the mean of its two directions
-    (`nn.aspan.flow_loss` on the coarse ground truth: image-0 cells -> image-1 cells and back)."""
-    from .nn.aspan import decode_flow, flow_loss
+    """ASpanFormer's flow loss on AdaMatcher's coarse ground truth, before its weight
+    (`LossInputs.flow_weight`, the released code's 0.1 applied twice): per span layer the mean of
+    its two directions, each `aspanformer.flow_nll` over the cells with a ground-truth match
+    (image-0 cells -> their image-1 targets, and back: each direction's many-to-one targets, where
+    ASpanFormer uses its one-to-one matches for both), summed over the layers."""
+    from .nn.aspanformer import flow_nll
 
     total = 0.0
-    for r0, r1 in zip(flows0, flows1, strict=True):
-        f0, v0 = decode_flow(r0, hw1)
-        f1, v1 = decode_flow(r1, hw0)
-        total = total + 0.5 * (
-            flow_loss(f0, v0, gt.coarse.valid0, gt.coarse.target0, hw1[1]) + flow_loss(f1, v1, gt.coarse.valid1, gt.coarse.target1, hw0[1])
-        )
+    for f0, f1 in zip(flows0, flows1, strict=True):
+        d0 = flow_nll(f0, gt.coarse.valid0, gt.coarse.target0, hw1[1])
+        d1 = flow_nll(f1, gt.coarse.valid1, gt.coarse.target1, hw0[1])
+        total = total + 0.5 * (d0 + d1)
     return total
 
 

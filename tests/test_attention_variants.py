@@ -1,7 +1,7 @@
 """The swappable attentions of the interaction module against slow references written here from
-their definitions: full softmax attention, QuadTree-B (dense form and explicit top-K selection)
-and ASpanFormer's global-local attention (pooled global part, directly gathered span windows),
-with masks and gradients; the flow loss on a hand-computed case."""
+their definitions: full softmax attention and QuadTree-B (dense form and explicit top-K
+selection), with masks and gradients, where the fixtures of the original code do not reach
+(unequal grids, masks; tests/test_variants_parity.py compares with the originals)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from adamatcher_jax.nn.aspan import aspan_attention, flow_loss, span_points
 from adamatcher_jax.nn.attention import full_attention
 from adamatcher_jax.nn.quadtree import quadtree_attention
 
@@ -197,97 +196,3 @@ def test_quadtree_ignores_masked_keys_and_batches_under_vmap():
     # leading axes are the same as one call per item
     one = quadtree_attention(q[1], k[1], v[1], (8, 8), (8, 8), None, km[1], topk=(4, 6))
     np.testing.assert_allclose(a[1], one, rtol=1e-6, atol=1e-6)
-
-
-# ------------------------------------------------------------------ aspan
-
-
-def _bilinear_ref(grid, m, x, y):
-    h, w = m.shape
-    val = np.zeros(grid.shape[-1])
-    for cy, cx in itertools.product((np.floor(y), np.floor(y) + 1), (np.floor(x), np.floor(x) + 1)):
-        if 0 <= cx <= w - 1 and 0 <= cy <= h - 1:
-            val += (1 - abs(x - cx)) * (1 - abs(y - cy)) * grid[int(cy), int(cx)]
-    nx, ny = round(x), round(y)
-    ok = 0 <= nx <= w - 1 and 0 <= ny <= h - 1 and bool(m[int(ny), int(nx)])
-    return val, ok
-
-
-def _aspan_local_ref(q, k, v, q_hw, kv_hw, flow, log_var, km, samples, radius, group):
-    (hq, wq), (hk, wk) = q_hw, kv_hw
-    nh, d = q.shape[1:]
-    q, k, v, flow, log_var = (np.asarray(a, np.float64) for a in (q, k, v, flow, log_var))
-    kg = np.concatenate([k, v], -1).reshape(hk, wk, nh, 2 * d)
-    kmg = np.asarray(km).reshape(hk, wk)
-    out = np.zeros((hq, wq, nh, d))
-    fl = flow.reshape(hq, wq, 2)
-    sp = np.maximum(2 * radius * np.exp(0.5 * log_var.reshape(hq, wq, 2)) / samples, 1)
-    offs = np.arange(samples) - samples / 2 + 0.5
-    for by, bx in itertools.product(range(hq // group), range(wq // group)):
-        cells = [(by * group + a, bx * group + b) for a in range(group) for b in range(group)]
-        c = np.mean([fl[p] for p in cells], 0)
-        s = np.mean([sp[p] for p in cells], 0)
-        pts = [(c[0] + ox * s[0], c[1] + oy * s[1]) for oy in offs for ox in offs]
-        sampled = [_bilinear_ref(kg.reshape(hk, wk, -1), kmg, x, y) for x, y in pts]
-        vals = np.stack([a for a, _ in sampled]).reshape(len(pts), nh, 2 * d)
-        ok = np.array([b for _, b in sampled])
-        for p in cells:
-            qv = q.reshape(hq, wq, nh, d)[p]
-            for h in range(nh):
-                a = _softmax_rows(vals[:, h, :d] @ qv[h] / np.sqrt(d), ok)
-                out[p][h] = a @ vals[:, h, d:]
-    return out.reshape(-1, nh, d)
-
-
-def test_aspan_local_window_equals_direct_gather_and_global_is_pooled_attention():
-    q_hw, kv_hw = (4, 8), (8, 8)
-    lq, lk = 32, 64
-    q, k, v = _rand(21, (lq, 2, 4), (lk, 2, 4), (lk, 2, 4))
-    rng = np.random.default_rng(0)
-    flow = jnp.asarray(rng.uniform(-1, 9, (lq, 2)), jnp.float32)  # some windows reach outside the grid
-    log_var = jnp.asarray(rng.normal(0, 1.5, (lq, 2)), jnp.float32)
-    km = jnp.asarray(rng.random(lk) > 0.2)
-    qm = jnp.asarray(rng.random(lq) > 0.1)
-    g, loc = aspan_attention(q, k, v, q_hw, kv_hw, flow, log_var, qm, km, pool=2, samples=4, radius=3.0, group=2)
-    want = _aspan_local_ref(q, k, v, q_hw, kv_hw, flow, log_var, km, 4, 3.0, 2) * np.asarray(qm)[:, None, None]
-    np.testing.assert_allclose(loc, want, rtol=1e-4, atol=1e-5)
-    # global: both sides pooled 2x2 (valid tokens), full attention, nearest upsampling
-    qs, ks, vs = _grids(q, k, v, q_hw, kv_hw, np.asarray(qm), np.asarray(km), 2)  # valid queries pooled
-    (qp, _), (kp, kpm), vp = qs[1], ks[1], vs[1]
-    pooled = _full_ref(
-        qp.reshape(-1, 2, 4), kp.reshape(-1, 2, 4), vp.reshape(-1, 2, 4), jnp.ones(qp.shape[0] * qp.shape[1]), jnp.asarray(kpm.reshape(-1))
-    )
-    up = jnp.repeat(jnp.repeat(pooled.reshape(2, 4, 2, 4), 2, 0), 2, 1).reshape(lq, 2, 4)
-    np.testing.assert_allclose(g, up * qm[:, None, None], rtol=1e-5, atol=1e-5)
-
-
-@pytest.mark.slow
-def test_aspan_span_follows_uncertainty_and_gradients_skip_the_flow():
-    flow = jnp.zeros((16, 2)) + 3.0
-    tight = span_points(flow, jnp.full((16, 2), -10.0), (4, 4), samples=4, radius=5.0, group=2)
-    wide = span_points(flow, jnp.full((16, 2), 4.0), (4, 4), samples=4, radius=5.0, group=2)
-    # a confident flow: unit spacing (the span's minimum); an uncertain one: spacing 2 sigma / samples
-    np.testing.assert_allclose(np.diff(np.unique(np.asarray(tight[0, :, 0]))), 1.0, rtol=1e-6)
-    np.testing.assert_allclose(np.diff(np.unique(np.asarray(wide[0, :, 0]))), 2 * 5.0 * np.exp(2.0) / 4, rtol=1e-5)
-    q, k, v = _rand(3, (16, 2, 4), (16, 2, 4), (16, 2, 4))
-
-    def f(q, k, v, flow, lv):
-        g, loc = aspan_attention(q, k, v, (4, 4), (4, 4), flow, lv, pool=2, samples=4, radius=2.0, group=2)
-        return jnp.sum(g * loc) + jnp.sum(loc**2)
-
-    grads = jax.grad(f, argnums=(0, 1, 2, 3, 4))(q, k, v, flow + 0.3, jnp.zeros((16, 2)))
-    for gr in grads[:3]:
-        assert np.all(np.isfinite(gr)) and np.any(gr != 0)
-    assert not np.any(grads[3]) and not np.any(grads[4]), "the sampling positions are not differentiated"
-
-
-def test_flow_loss_hand_case():
-    # two cells with ground truth in a width-4 grid: targets 5 -> (1, 1) and 2 -> (2, 0)
-    flow = jnp.asarray([[1.0, 2.0], [2.0, 0.0], [9.0, 9.0]])
-    log_var = jnp.asarray([[0.0, np.log(2.0)], [1.0, 0.0], [0.0, 0.0]])
-    valid = jnp.asarray([True, True, False])
-    target = jnp.asarray([5, 2, 0])
-    # per coordinate: lv + exp(-lv) (gt - f)^2 -> [0, ln2 + 1/2], [1, 0]
-    want = (0.0 + (np.log(2.0) + 0.5) + 1.0 + 0.0) / 4
-    np.testing.assert_allclose(flow_loss(flow, log_var, valid, target, 4), want, rtol=1e-6)
-    assert float(flow_loss(flow, log_var, jnp.zeros(3, bool), target, 4)) == 0.0

@@ -125,7 +125,12 @@ def test_attention_and_interaction_choices_are_checked_and_reach_the_model():
         ({"attention": "softmax"}, "attention must be"),
         ({"interaction": "superglue"}, "interaction must be"),
         ({"quadtree_topk": ()}, "quadtree_topk"),
-        ({"aspan_pool": 3}, "aspan_pool"),
+        ({"aspan_coarsest": (0, 26)}, "aspan_coarsest"),
+        ({"aspan_block_order": "raster"}, "aspan_block_order"),
     ):
         with pytest.raises(ValueError, match=msg):
             tiny(**bad)
+    # a saved config of the earlier, different 'aspan' layers is refused by name
+    old = {**json.loads(tiny(attention="aspan").to_json()), "aspan_pool": 4, "aspan_group": 2}
+    with pytest.raises(ValueError, match="earlier 'aspan' attention"):
+        AdaMatcherConfig.from_dict(old)

@@ -60,10 +60,14 @@ def test_parameters_of_each_variant():
     assert names(attention="full") == base
     qt = names(attention="quadtree") - base
     assert qt == {f"feature_interaction.layers{s}.{i}.{n}" for s in (1, 3) for i in (0, 1) for n in ("level_weights", "merge.bias")}
-    asp = names(attention="aspan") - base
-    assert {n for n in asp if "flow_head" in n} == {
-        f"feature_interaction.layers{s}.1.flow_head_{j}.kernel" for s in (1, 3) for j in (0, 2)
-    }, "flow heads on the cross layers only"
+    asp = names(attention="aspan")
+    assert {n for n in asp if "flow_decoder" in n} == {
+        f"feature_interaction.layers{s}.1.flow_decoder_{j}.kernel" for s in (1, 3) for j in (0, 2)
+    }, "flow heads on the cross (span) layers only"
+    assert {n.split(".")[1] for n in asp - base} == {"pos_transform", "flow_init", "layers1", "layers3"}
+    assert {n for n in base - asp if n.startswith("feature_interaction.layers1.0")} == set(), "self layers stay the official ones"
+    la = names(interaction="loftr", attention="aspan")
+    assert {n.split(".")[2] for n in la if n.startswith("feature_interaction.transformer.")} == {"pos_transform", "ini_layer", "layers"}
     loftr = names(interaction="loftr")
     assert not any("decoder" in n or "cas_module" in n for n in loftr)
     assert len({n.split(".")[2] for n in loftr if n.startswith("feature_interaction.layers.")}) == 8
@@ -75,7 +79,8 @@ def test_saved_config_keeps_the_variant_and_batched_and_exported_matching_agree(
     from adamatcher_jax import Matcher
     from adamatcher_jax.export import export_matcher
 
-    model = AdaMatcher(tiny(attention=attention, interaction=interaction, max_matches=64), rngs=nnx.Rngs(1))
+    # an untrained model: a low proposal threshold so that it proposes matches at all
+    model = AdaMatcher(tiny(attention=attention, interaction=interaction, max_matches=64, inference_conf_threshold=0.05), rngs=nnx.Rngs(1))
     model.eval()
     save_npz(model, tmp_path / "m.npz")
     matcher = Matcher.from_weights(tmp_path / "m.npz", compilation_cache=False)

@@ -102,7 +102,7 @@ def test_quadtree_module_with_the_original_weights_equals_quadtree_attention():
     load_renamed(layer, sd, QUADTREE_ATTENTION, source="QuadtreeAttention fixture")
     x, t = (jnp.asarray(z[f"in/{n}"][0], jnp.float32) for n in ("x", "target"))
     with jax.default_matmul_precision("highest"):
-        msg, _ = jax.jit(lambda x, t: layer.attend(x, t, grids=(hw, hw)))(x, t)
+        msg = jax.jit(lambda x, t: layer.attend(x, t, grids=(hw, hw)))(x, t)
     np.testing.assert_allclose(msg, z["out/module_out"][0], atol=2e-5, rtol=1e-5)
     with pytest.raises(CheckpointError, match=r"missing keys \(1\): proj.bias"):
         load_renamed(layer, {k: v for k, v in sd.items() if k != "proj.bias"}, QUADTREE_ATTENTION)
@@ -332,3 +332,63 @@ def test_aspan_flow_loss_equals_the_original():
     pad = [jnp.concatenate([i, jnp.zeros(8, i.dtype)]) for i in ids]
     valid = jnp.arange(48) < 40
     np.testing.assert_allclose(flow_loss(f0, f1, *pad, hw0, hw1, flow_weight=0.1, valid=valid)[0], total, rtol=1e-6)
+
+
+def test_aspan_layer_attention_reads_the_stopped_flow():
+    """As the original (`flow0.detach()`), the flow head learns only from the flow loss: the
+    layer's features do not depend on the flow head's weights through the sample positions, the
+    flows do."""
+    from flax import nnx
+
+    from adamatcher_jax.nn.aspanformer import ASpanLayer
+
+    z = _load(ASPAN_LAYER[1])
+    nh, hw0, hw1, ds0, ds1 = _meta(z)
+    layer = _loaded(ASpanLayer(int(z["meta/d_model"]), int(z["meta/d_flow"]), nh, rngs=nnx.Rngs(0)), z)
+    m0, m1 = _masks(z)
+    args = [tokens(z[k]) for k in ("in/x0", "in/x1", "in/flow_feature0", "in/flow_feature1", "in/pos0", "in/pos1")]
+    gd, params, rest = nnx.split(layer, nnx.Param, ...)
+
+    def out(p, which):
+        o = nnx.merge(gd, p, rest)(*args, hw0, hw1, m0, m1, ds0, ds1)
+        return jnp.sum(o[0] ** 2) + jnp.sum(o[1] ** 2) if which == "features" else jnp.sum(o[4] ** 2) + jnp.sum(o[5] ** 2)
+
+    for which, expect_zero in (("features", True), ("flows", False)):
+        g = jax.jit(jax.grad(out), static_argnums=1)(params, which)
+        head = max(float(jnp.abs(g["flow_decoder_0"]["kernel"][...]).max()), float(jnp.abs(g["flow_decoder_2"]["kernel"][...]).max()))
+        assert (head == 0.0) == expect_zero, (which, head)
+
+
+def test_aspanformer_checkpoint_loads_into_the_loftr_interaction():
+    """ASpanFormer's coarse transformer under its checkpoint names (`loftr_coarse.*`, also with
+    Lightning's `matcher.` prefix) loads into interaction="loftr", attention="aspan" and computes
+    the original's output there; a checkpoint that does not fit is one clear error."""
+    from flax import nnx
+
+    from adamatcher_jax import AdaMatcher, tiny
+    from adamatcher_jax.convert import CheckpointError, load_aspanformer
+
+    z = _load("aspan_transformer_16x16_16x24_h8_mask")
+    nh, hw0, hw1, ds0, ds1 = _meta(z)
+    cfg = tiny(interaction="loftr", attention="aspan", nhead=nh, aspan_block_order="released")
+    model = AdaMatcher(cfg, rngs=nnx.Rngs(0))
+    assert len(model.feature_interaction.transformer.layers) == 4  # ASpanFormer's layer_num
+    model.feature_interaction.transformer.layers = nnx.List(list(model.feature_interaction.transformer.layers)[2:])  # the fixture has 2
+    sd = {"matcher.loftr_coarse." + k: v for k, v in _params(z).items()}
+    load_aspanformer(model, sd)
+    m0, m1 = (jnp.asarray(z[f"in/mask{i}"][0]) for i in (0, 1))
+    args = [tokens(z[k]) for k in ("in/feat0", "in/feat1", "in/pos_encoding0", "in/pos_encoding1")]
+    with jax.default_matmul_precision(HIGHEST):
+        out = jax.jit(lambda *a: model.feature_interaction.transformer(*a, hw0, hw1, m0, m1, ds0, ds1))(*args)
+    np.testing.assert_allclose(out.feat1, z["released/out/feat1"][0], atol=2e-4)
+    # the interaction itself (its own sine encoding, bool masks, ASpanFormer's pooling rule) runs
+    # the transformer and hands every span layer's flows to the loss
+    inter = jax.jit(lambda a, b: model.feature_interaction(a, b, hw0, hw1, m0, m1))(args[0], args[1])
+    assert inter.y1.shape == (384, 32) and inter.flows0.shape == (2, 256, 4) and inter.flows1.shape == (2, 384, 4)
+    assert np.isfinite(np.asarray(inter.y0)).all() and np.array_equal(np.asarray(inter.cas0).reshape(-1), np.asarray(m0, np.float32))
+    with pytest.raises(CheckpointError, match=r"missing keys \(1\): loftr_coarse.layers.0.q_proj.weight"):
+        load_aspanformer(model, {k: v for k, v in sd.items() if not k.endswith("layers.0.q_proj.weight")})
+    with pytest.raises(CheckpointError, match="no 'loftr_coarse"):
+        load_aspanformer(model, {"backbone.conv1.weight": np.zeros(1)})
+    with pytest.raises(ValueError, match="interaction='loftr' and attention='aspan'"):
+        load_aspanformer(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), sd)

@@ -51,6 +51,7 @@ class ASpanOptions(NamedTuple):
     nsample: tuple[int, int] = (2, 8)
     radius: float = 5.0
     block_order: str = "fixed"
+    coarsest: tuple[int, int] = (26, 26)  # COARSEST_LEVEL: the global pooling rule (`global_pooling`)
 
 
 def _grid(x, hw):
@@ -200,9 +201,7 @@ class AttentionLevels(NamedTuple):
     valid_fine: jax.Array | None
 
 
-def hierarchical_attention(
-    q, k, v, flow, hw0, hw1, nhead, temp, merge0, merge2, m0=None, m1=None, ds0=(4, 4), ds1=(4, 4), opts=None
-):
+def hierarchical_attention(q, k, v, flow, hw0, hw1, nhead, temp, merge0, merge2, m0=None, m1=None, ds0=(4, 4), ds1=(4, 4), opts=None):
     """`HierachicalAttention.forward`: q [L0, C] on hw0, k, v [L1, C] on hw1, flow [L0, 4] (x, y
     in hw1's pixel-edge coordinates, log-variances), masks [L] float 0/1 or None, temp the global
     softmax temperature, merge0 [3C, C] / merge2 [C, C] the fusion MLP. Returns (fused [L0, C],
@@ -408,23 +407,47 @@ class ASpanTransformer(nnx.Module):
 
 
 def global_pooling(hw, coarsest=(26, 26)):
-    """ASpanFormer's global pooling factor of a 1/8 grid: (int(h / coarsest_h), int(w / coarsest_w))."""
-    return (int(hw[0] / coarsest[0]), int(hw[1] / coarsest[1]))
+    """ASpanFormer's global pooling factor of a 1/8 grid, per axis int(side / coarsest) (its
+    `ASpanFormer.forward`), at least 1; where that does not divide the side (the released code
+    then fails to concatenate the levels) the largest divisor of the side below it."""
+    out = []
+    for side, c in zip(hw, coarsest, strict=True):
+        ds = max(int(side / c), 1)
+        while side % ds:
+            ds -= 1
+        out.append(ds)
+    return tuple(out)
+
+
+def _nll(f, gt):
+    """ASpanFormer's per-coordinate Gaussian NLL lv + exp(-lv) (gt - xy)^2: f [..., 4], gt [..., 2]."""
+    return f[..., 2:] + jnp.exp(-f[..., 2:]) * (gt - f[..., :2]) ** 2
+
+
+def _cell_xy(idx, w: int, dtype):
+    """The flow target of a matched cell: its index (x = i % w, y = i // w), as the released loss
+    (the flow itself is a pixel-edge coordinate: the half-cell offset of the released code)."""
+    return jnp.stack([idx % w, idx // w], -1).astype(dtype)
+
+
+def flow_nll(flow, valid, target, w_other: int):
+    """One direction and layer of the flow loss on dense targets: flow [L, 4] (`decode_flow`),
+    valid [L] bool (cells with a ground-truth match), target [L] (the matched cell of the other
+    grid, width w_other). The mean over the valid cells and both axes; 0 without any."""
+    nll = _nll(flow, _cell_xy(target, w_other, flow.dtype))
+    return jnp.sum(jnp.where(valid[:, None], nll, 0.0)) / jnp.maximum(2 * jnp.sum(valid), 1)
 
 
 def flow_loss(flows0, flows1, b_ids, i_ids, j_ids, hw0, hw1, flow_weight: float = 0.1, valid=None):
     """`ASpanLoss`'s flow loss: flows [layers, B, L, 4], the coarse ground-truth matches (b, i, j)
     (image-0 cell i matches image-1 cell j; `valid` [M] bool marks the real ones when the arrays are
-    padded to a static size). Per layer and direction: the mean over matches and both axes of
-    lv + exp(-lv) (gt - xy)^2 with gt the matched cell's index (x = j % w, y = j // w), times
-    flow_weight; (dir0 + dir1) / 2 per layer, times flow_weight again (as the released code).
-    Returns (total, per-layer [layers], (dir0 [layers], dir1 [layers]))."""
+    padded to a static size). Per layer and direction the mean of `_nll` over the matches and both
+    axes times flow_weight; (dir0 + dir1) / 2 per layer, times flow_weight again (as the released
+    code). Returns (total, per-layer [layers], (dir0 [layers], dir1 [layers]))."""
     valid = jnp.ones(b_ids.shape, bool) if valid is None else valid
 
     def one(flows, b, src, dst, w_other):
-        f = flows[:, b, src]  # [layers, M, 4]
-        gt = jnp.stack([dst % w_other, dst // w_other], -1).astype(f.dtype)
-        nll = f[..., 2:] + jnp.exp(-f[..., 2:]) * (gt[None] - f[..., :2]) ** 2
+        nll = _nll(flows[:, b, src], _cell_xy(dst, w_other, flows.dtype)[None])  # [layers, M, 2]
         n = jnp.maximum(2 * jnp.sum(valid), 1)
         return jnp.sum(jnp.where(valid[None, :, None], nll, 0.0), (1, 2)) / n * flow_weight
 

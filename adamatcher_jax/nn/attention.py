@@ -1,10 +1,11 @@
 """Attention functions and the encoder / decoder layers of AdaMatcher (spec section 6).
 
-The official model uses linear attention everywhere; `full_attention`, QuadTree attention
-(`quadtree.quadtree_attention`) and ASpanFormer's global-local attention
-(`aspan.aspan_attention`) are the swappable alternatives of the interaction module's layers
-(`AdaMatcherConfig.attention`). All functions accept any number of leading batch axes: tokens are
-[..., L, C] (grid variants: one grid per call, leading axes vmapped).
+The official model uses linear attention everywhere; `full_attention` and QuadTree attention
+(`quadtree.quadtree_attention`) are the swappable alternatives of the interaction module's layers
+(`AdaMatcherConfig.attention`); ASpanFormer's span layers are their own modules
+(`aspanformer.ASpanLayer`), which the interaction uses for attention="aspan". All functions accept
+any number of leading batch axes: tokens are [..., L, C] (grid variants: one grid per call,
+leading axes vmapped).
 """
 
 from __future__ import annotations
@@ -17,10 +18,11 @@ import numpy as np
 from flax import nnx
 from jax import lax
 
-from . import aspan, quadtree
+from . import quadtree
 from .layers import layer_norm, linear
 
 ATTENTIONS = ("linear", "full", "quadtree", "aspan")
+LAYER_ATTENTIONS = ("linear", "full", "quadtree")  # what an EncoderLayer runs
 
 
 class AttentionOptions(NamedTuple):
@@ -28,10 +30,6 @@ class AttentionOptions(NamedTuple):
 
     kind: str = "linear"
     quadtree_topk: tuple[int, ...] = (16, 8)
-    aspan_pool: int = 4
-    aspan_samples: int = 8
-    aspan_radius: float = 5.0
-    aspan_group: int = 2
 
 
 def full_attention(q, k, v, q_mask=None, kv_mask=None):
@@ -123,17 +121,14 @@ class EncoderLayer(nnx.Module):
 
     attention: `AttentionOptions` (default: the official linear attention). The grid variants need
     the two token grids at call time (`grids=((hq, wq), (hk, wk))`). quadtree adds the level
-    weights; aspan adds the projection of the local message and, for a cross layer (`cross`), the
-    flow head (d -> d/2 -> 4, ReLU) whose prediction centres the local windows; a self layer's
-    window is centred on the query itself with log-variance 0.
+    weights and a bias on the output projection (QuadTree's `QuadtreeAttention`).
     """
 
-    def __init__(self, d: int, nhead: int, *, rngs: nnx.Rngs, attention: AttentionOptions | None = None, cross: bool = False):
+    def __init__(self, d: int, nhead: int, *, rngs: nnx.Rngs, attention: AttentionOptions | None = None):
         self.nhead = nhead
         self.opts = attention or AttentionOptions()
-        if self.opts.kind not in ATTENTIONS:
-            raise ValueError(f"attention must be one of {', '.join(ATTENTIONS)}, got {self.opts.kind!r}")
-        self.cross = cross
+        if self.opts.kind not in LAYER_ATTENTIONS:
+            raise ValueError(f"an EncoderLayer's attention must be one of {', '.join(LAYER_ATTENTIONS)}, got {self.opts.kind!r}")
         self.q_proj = linear(d, d, rngs=rngs)
         self.k_proj = linear(d, d, rngs=rngs)
         self.v_proj = linear(d, d, rngs=rngs)
@@ -147,28 +142,18 @@ class EncoderLayer(nnx.Module):
         if self.opts.kind == "quadtree":
             # coarsest level first, N(0, 1) as the original's `torch.randn(scale)`
             self.level_weights = nnx.Param(jax.random.normal(rngs.params(), (len(self.opts.quadtree_topk) + 1,), jnp.float32))
-        if self.opts.kind == "aspan":
-            self.local_merge = linear(d, d, rngs=rngs)
-            if cross:
-                self.flow_head_0 = linear(d, d // 2, rngs=rngs)
-                self.flow_head_2 = linear(d // 2, 4, rngs=rngs)
 
     def __call__(self, x, source, x_mask=None, source_mask=None, *, short: bool = False, grids=None):
-        return self.step(x, source, x_mask, source_mask, short=short, grids=grids)[0]
-
-    def step(self, x, source, x_mask=None, source_mask=None, *, short: bool = False, grids=None):
-        """(updated x, raw flow-head output [L, 4] of an aspan cross layer, else None)."""
-        msg, raw = self.attend(self.pre_norm_q(x), self.pre_norm_kv(source), x_mask, source_mask, short=short, grids=grids)
-        x = x + msg
+        x = x + self.attend(self.pre_norm_q(x), self.pre_norm_kv(source), x_mask, source_mask, short=short, grids=grids)
         h = jax.nn.gelu(self.mlp_0(self.norm2(x)), approximate=False)
-        return x + self.mlp_2(h), raw
+        return x + self.mlp_2(h)
 
     def attend(self, q, kv, x_mask=None, source_mask=None, *, short: bool = False, grids=None):
         """The attention block on normalised tokens: projections, attention, output projection
-        (QuadTree's `QuadtreeAttention` module for `quadtree`). Returns (message [L, C], raw flow)."""
+        (QuadTree's `QuadtreeAttention` module for `quadtree`). Returns the message [L, C]."""
         qh, kh, vh = _heads(self.q_proj(q), self.nhead), _heads(self.k_proj(kv), self.nhead), _heads(self.v_proj(kv), self.nhead)
-        kind, raw = self.opts.kind, None
-        if kind in ("quadtree", "aspan") and grids is None:
+        kind = self.opts.kind
+        if kind == "quadtree" and grids is None:
             raise ValueError(f"{kind} attention needs the token grids: grids=((hq, wq), (hk, wk))")
         if kind == "linear":
             msg = self.merge(_merge_heads(linear_attention(qh, kh, vh, x_mask, source_mask, short=short)))
@@ -179,22 +164,7 @@ class EncoderLayer(nnx.Module):
                 qh, kh, vh, *grids, x_mask, source_mask, topk=self.opts.quadtree_topk, level_weights=self.level_weights[...]
             )
             msg = self.merge(_merge_heads(o))
-        else:
-            (hq, wq), kv_hw = grids
-            if self.cross:
-                raw = self.flow_head_2(jax.nn.relu(self.flow_head_0(q))).astype(jnp.float32)
-                flow, log_var = aspan.decode_flow(raw, kv_hw)
-            else:
-                yy, xx = jnp.meshgrid(jnp.arange(hq), jnp.arange(wq), indexing="ij")
-                flow = jnp.stack([xx.reshape(-1), yy.reshape(-1)], -1).astype(jnp.float32)
-                log_var = jnp.zeros_like(flow)
-            o = self.opts
-            g, loc = aspan.aspan_attention(
-                qh, kh, vh, (hq, wq), kv_hw, flow, log_var, x_mask, source_mask,
-                pool=o.aspan_pool, samples=o.aspan_samples, radius=o.aspan_radius, group=o.aspan_group,
-            )  # fmt: skip
-            msg = self.merge(_merge_heads(g)) + self.local_merge(_merge_heads(loc))
-        return msg, raw
+        return msg
 
 
 class MultiHeadAttention(nnx.Module):

@@ -12,8 +12,10 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from ..matching.position import sine_position_table
+from .aspanformer import ASpanLayer, ASpanOptions, ASpanTransformer, FlowInitializer, global_pooling
 from .attention import AttentionOptions, EncoderLayer, TransformerDecoder, split_key
-from .layers import conv
+from .layers import conv, linear
 
 
 class InteractionOutput(NamedTuple):
@@ -26,8 +28,9 @@ class InteractionOutput(NamedTuple):
     query0, query1 [1, C]: decoded co-visible queries (before stage 2).
     cas_logit0/1 [h, w]: CAS conv-head logits; attn_mask0/1 [h, w]: sigmoid(<hs, x_mid>) (* mask).
     mem0, mem1 [L, C]: tokens after stage 1 (the decoder memory).
-    flows0, flows1 [n, L, 4] (aspan attention only, else None): the raw flow-head outputs of the
-        n cross layers (`aspan.decode_flow`), for the flow loss.
+    flows0, flows1 [n, L, 4] (aspan attention only, else None): the flows of the n span layers
+        (x, y in the other grid's pixel-edge coordinates, log-variances; `aspanformer.decode_flow`),
+        for the flow loss.
     """
 
     y0: jax.Array
@@ -61,22 +64,62 @@ class CASHead(nnx.Module):
         return self.block_2(jax.nn.relu(self.block_0(x)))[..., 0]
 
 
-def _self_cross(layers, x0, x1, m0, m1, hw0, hw1):
-    """Pairs of (self, cross) layers, both images updated simultaneously by each. Returns (x0, x1,
-    [raw flows of image 0 per cross layer], [... image 1]) (flows only from aspan cross layers)."""
+class SpanState(NamedTuple):
+    """What ASpanFormer's span layers carry besides the tokens: the flow features [L, F] of both
+    images, the projected positional encodings [L, F], float masks and the global pooling."""
+
+    ff0: jax.Array
+    ff1: jax.Array
+    pos0: jax.Array
+    pos1: jax.Array
+    m0: jax.Array
+    m1: jax.Array
+    ds0: tuple
+    ds1: tuple
+
+
+def _self_cross(layers, x0, x1, m0, m1, hw0, hw1, span: SpanState | None = None):
+    """Pairs of (self, cross) layers, both images updated simultaneously by each. A cross layer
+    that is an `ASpanLayer` reads and updates the flow features of `span`. Returns (x0, x1, [flows
+    of image 0 per span layer], [... image 1], span)."""
     f0, f1 = [], []
     for sa, ca in zip(layers[::2], layers[1::2], strict=True):
         x0 = sa(x0, x0, m0, m0, grids=(hw0, hw0))
         x1 = sa(x1, x1, m1, m1, grids=(hw1, hw1))
-        (x0, r0), (x1, r1) = ca.step(x0, x1, m0, m1, grids=(hw0, hw1)), ca.step(x1, x0, m1, m0, grids=(hw1, hw0))
-        if r0 is not None:
-            f0.append(r0)
-            f1.append(r1)
-    return x0, x1, f0, f1
+        if isinstance(ca, ASpanLayer):
+            x0, x1, ff0, ff1, fl0, fl1, _ = ca(
+                x0, x1, span.ff0, span.ff1, span.pos0, span.pos1, hw0, hw1, span.m0, span.m1, span.ds0, span.ds1
+            )
+            span = span._replace(ff0=ff0, ff1=ff1)
+            f0.append(fl0)
+            f1.append(fl1)
+        else:
+            x0, x1 = ca(x0, x1, m0, m1, grids=(hw0, hw1)), ca(x1, x0, m1, m0, grids=(hw1, hw0))
+    return x0, x1, f0, f1, span
 
 
-def _pairs(d, nhead, n, opts, rngs):
-    return nnx.List([EncoderLayer(d, nhead, rngs=rngs, attention=opts, cross=bool(i % 2)) for i in range(2 * n)])
+def _pairs(d, nhead, n, opts, rngs, aspan: ASpanOptions | None = None, last_updates_flow: bool = True):
+    """n (self, cross) pairs. With `aspan` the cross layers are ASpanFormer's span layers and the
+    self layers the official linear-attention layers (ASpanFormer has no self layers)."""
+    if aspan is None:
+        return nnx.List([EncoderLayer(d, nhead, rngs=rngs, attention=opts) for _ in range(2 * n)])
+    out = []
+    for i in range(n):
+        out.append(EncoderLayer(d, nhead, rngs=rngs))
+        out.append(ASpanLayer(d, d // 2, nhead, rngs=rngs, update_flow=last_updates_flow or i < n - 1, opts=aspan))
+    return nnx.List(out)
+
+
+def _span_start(init, pos_transform, x0, x1, hw0, hw1, m0, m1, opts: ASpanOptions):
+    """ASpanFormer's start of the span layers: the projected positional encodings and the flow
+    initializer's features (x0, x1 updated, flow features). Returns (x0, x1, SpanState)."""
+    c = x0.shape[-1]
+    p0 = pos_transform(sine_position_table(*hw0, c).reshape(-1, c).astype(x0.dtype))
+    p1 = pos_transform(sine_position_table(*hw1, c).reshape(-1, c).astype(x1.dtype))
+    f0, f1 = m0.astype(x0.dtype), m1.astype(x1.dtype)
+    ds0, ds1 = global_pooling(hw0, opts.coarsest), global_pooling(hw1, opts.coarsest)
+    x0, x1, ff0, ff1, _, _ = init(x0, x1, p0, p1, hw0, hw1, f0, f1, ds0, ds1)
+    return x0, x1, SpanState(ff0, ff1, p0, p1, f0, f1, ds0, ds1)
 
 
 def _stack(flows):
@@ -88,24 +131,42 @@ class FeatureInteraction(nnx.Module):
     layers that attend to or from the single co-visible query token (the decoder and stage 2) run
     softmax attention for `full` and the official linear attention otherwise (with one source
     token every variant gives the same message; a single query has no grid to build a pyramid or
-    a span on)."""
+    a span on).
 
-    def __init__(self, d: int, nhead: int, num_decoder_layers: int, *, rngs: nnx.Rngs, attention: AttentionOptions | None = None):
+    AdaMatcher-ASpan (`aspan`: the options of the span layers): ASpanFormer's flow initializer
+    and positional-encoding projection before stage 1, its span layers as the cross layers of
+    stages 1 and 3 (the flow features pass through stage 2 unchanged; the last span layer does not
+    update them), the official linear-attention layers as the self layers."""
+
+    def __init__(
+        self,
+        d: int,
+        nhead: int,
+        num_decoder_layers: int,
+        *,
+        rngs: nnx.Rngs,
+        attention: AttentionOptions | None = None,
+        aspan: ASpanOptions | None = None,
+    ):
         opts = attention or AttentionOptions()
         token = AttentionOptions(kind="full" if opts.kind == "full" else "linear")
-        self.layers1 = _pairs(d, nhead, 1, opts, rngs)
+        self.aspan = aspan
+        if aspan is not None:
+            self.pos_transform = linear(d, d // 2, rngs=rngs)
+            self.flow_init = FlowInitializer(d, d // 2, nhead, 2, rngs=rngs)
+        self.layers1 = _pairs(d, nhead, 1, opts, rngs, aspan)
         self.feature_embed = nnx.Param(jax.random.normal(rngs.params(), (1, d), jnp.float32) * 0.01)
         self.decoder = TransformerDecoder(d, nhead, num_decoder_layers, rngs=rngs, full=opts.kind == "full")
         self.layers2 = nnx.List([EncoderLayer(d, nhead, rngs=rngs, attention=token)])
-        self.layers3 = _pairs(d, nhead, 1, opts, rngs)
+        self.layers3 = _pairs(d, nhead, 1, opts, rngs, aspan, last_updates_flow=False)
         self.cas_module = CASHead(d, rngs=rngs)
 
     def __call__(self, x0, x1, hw0, hw1, m0, m1, key=None) -> InteractionOutput:
         """x0 [L0, C], x1 [L1, C] (features + PE); hw = (h, w) of the 1/8 grids; m = [L] bool masks.
         key: PRNG key of the training-mode dropout in the query decoder (None = evaluation), or
         `attention.DropoutMasks` [2 images, decoder layers, 2 sites, ...] replaying recorded masks."""
-        x0, x1, fa0, fa1, q0, q1, x0_mid, x1_mid, hs0, hs1 = self._stages12(x0, x1, hw0, hw1, m0, m1, key)
-        y0, y1, fb0, fb1 = _self_cross(self.layers3, x0_mid, x1_mid, m0, m1, hw0, hw1)
+        x0, x1, fa0, fa1, q0, q1, x0_mid, x1_mid, hs0, hs1, span = self._stages12(x0, x1, hw0, hw1, m0, m1, key)
+        y0, y1, fb0, fb1, _ = _self_cross(self.layers3, x0_mid, x1_mid, m0, m1, hw0, hw1, span)
 
         cas0, logit0, att0 = self._cas(x0_mid, hs0, hw0, m0)
         cas1, logit1, att1 = self._cas(x1_mid, hs1, hw1, m1)
@@ -116,7 +177,10 @@ class FeatureInteraction(nnx.Module):
     def _stages12(self, x0, x1, hw0, hw1, m0, m1, key):
         """Stage 1 (self, cross), the co-visible query decoder and stage 2 (query <-> tokens)."""
         k0, k1 = split_key(key, 2)
-        x0, x1, fa0, fa1 = _self_cross(self.layers1, x0, x1, m0, m1, hw0, hw1)
+        span = None
+        if self.aspan is not None:
+            x0, x1, span = _span_start(self.flow_init, self.pos_transform, x0, x1, hw0, hw1, m0, m1, self.aspan)
+        x0, x1, fa0, fa1, span = _self_cross(self.layers1, x0, x1, m0, m1, hw0, hw1, span)
         pos = self.feature_embed[...]
         tgt = jnp.zeros_like(pos)
         q0, _ = self.decoder(tgt, x0, pos, m0, k0)
@@ -126,12 +190,12 @@ class FeatureInteraction(nnx.Module):
         hs1 = enc2(q1, x0, None, m0)
         x1_mid = enc2(x1, q0, m1, None)
         hs0 = enc2(q0, x1, None, m1)
-        return x0, x1, fa0, fa1, q0, q1, x0_mid, x1_mid, hs0, hs1
+        return x0, x1, fa0, fa1, q0, q1, x0_mid, x1_mid, hs0, hs1, span
 
     def covisibility(self, x0, x1, hw0, hw1, m0, m1):
         """Only the co-visibility maps (cas0 [h0, w0], cas1 [h1, w1]) of `__call__` (evaluation
         mode): the stages they depend on (1, the decoder, 2 and the CAS head), without stage 3."""
-        _, _, _, _, _, _, x0_mid, x1_mid, hs0, hs1 = self._stages12(x0, x1, hw0, hw1, m0, m1, None)
+        _, _, _, _, _, _, x0_mid, x1_mid, hs0, hs1, _ = self._stages12(x0, x1, hw0, hw1, m0, m1, None)
         return self._cas(x0_mid, hs0, hw0, m0)[0], self._cas(x1_mid, hs1, hw1, m1)[0]
 
     def _cas(self, x_mid, hs, hw, mask):
@@ -148,14 +212,38 @@ class LoFTRInteraction(nnx.Module):
     (self, cross) pairs of the configured attention and no co-visibility decoder, so every valid
     cell counts as co-visible (cas = the cell mask; the loss has no co-visibility terms). The
     outputs keep `InteractionOutput`'s fields: the stage-2 tokens are the final ones, the query
-    fields are zeros, the CAS logits +30 on valid cells (sigmoid 1)."""
+    fields are zeros, the CAS logits +30 on valid cells (sigmoid 1).
 
-    def __init__(self, d: int, nhead: int, *, rngs: nnx.Rngs, attention: AttentionOptions | None = None, layers: int = 4):
-        self.layers = _pairs(d, nhead, layers, attention or AttentionOptions(), rngs)
+    With `aspan` it is ASpanFormer's coarse transformer itself (`aspanformer.ASpanTransformer`:
+    the flow initializer and `layers` span layers, no self layers); `convert.load_aspanformer`
+    loads the released model's `loftr_coarse` weights into it."""
+
+    def __init__(
+        self,
+        d: int,
+        nhead: int,
+        *,
+        rngs: nnx.Rngs,
+        attention: AttentionOptions | None = None,
+        layers: int = 4,
+        aspan: ASpanOptions | None = None,
+    ):
+        self.aspan = aspan
+        if aspan is not None:
+            self.transformer = ASpanTransformer(d, d // 2, nhead, rngs=rngs, init_layers=2, layers=layers, opts=aspan)
+        else:
+            self.layers = _pairs(d, nhead, layers, attention or AttentionOptions(), rngs)
 
     def __call__(self, x0, x1, hw0, hw1, m0, m1, key=None) -> InteractionOutput:
         del key  # no dropout
-        y0, y1, f0, f1 = _self_cross(self.layers, x0, x1, m0, m1, hw0, hw1)
+        if self.aspan is not None:
+            c = x0.shape[-1]
+            pe0, pe1 = (sine_position_table(*hw, c).reshape(-1, c).astype(x0.dtype) for hw in (hw0, hw1))
+            ds0, ds1 = global_pooling(hw0, self.aspan.coarsest), global_pooling(hw1, self.aspan.coarsest)
+            out = self.transformer(x0, x1, pe0, pe1, hw0, hw1, m0, m1, ds0, ds1)
+            y0, y1, f0, f1 = out.feat0, out.feat1, list(out.flows0), list(out.flows1)
+        else:
+            y0, y1, f0, f1, _ = _self_cross(self.layers, x0, x1, m0, m1, hw0, hw1)
         c0, c1 = m0.reshape(hw0).astype(jnp.float32), m1.reshape(hw1).astype(jnp.float32)
         z = jnp.zeros((1, x0.shape[-1]), x0.dtype)
         return InteractionOutput(y0, y1, c0, c1, y0, y1, z, z, z, z, 30.0 * c0, 30.0 * c1, c0, c1, y0, y1, _stack(f0), _stack(f1))

@@ -50,10 +50,13 @@ class AdaMatcher(nnx.Module):
         with compute_dtype(None if cfg.compute_dtype == "float32" else jnp.dtype(cfg.compute_dtype)):
             self.backbone = ResNetFPN(cfg.initial_dim, cfg.block_dims, rngs=rngs)
             opts = cfg.attention_options
+            aspan = cfg.aspan_options if cfg.attention == "aspan" else None
             if cfg.interaction == "loftr":
-                self.feature_interaction = LoFTRInteraction(cfg.d_model, cfg.nhead, rngs=rngs, attention=opts)
+                self.feature_interaction = LoFTRInteraction(cfg.d_model, cfg.nhead, rngs=rngs, attention=opts, aspan=aspan)
             else:
-                self.feature_interaction = FeatureInteraction(cfg.d_model, cfg.nhead, cfg.num_decoder_layers, rngs=rngs, attention=opts)
+                self.feature_interaction = FeatureInteraction(
+                    cfg.d_model, cfg.nhead, cfg.num_decoder_layers, rngs=rngs, attention=opts, aspan=aspan
+                )
             self.fine_module = FineModule(cfg.d_model, cfg.d_fine, cfg.nhead, cfg.fine_groups, rngs=rngs)
 
     # ---------------------------------------------------------------- stages
