@@ -34,6 +34,9 @@ _LEAF = {
     "mean": "running_mean",
     "var": "running_var",
     "level_weights": "level_weights",
+    # ASpanFormer's layernorm2d and global temperature (attention="aspan")
+    "affine": "affine",
+    "temp": "temp",
 }
 
 
@@ -240,7 +243,7 @@ def export_official(model: AdaMatcher) -> dict[str, np.ndarray]:
     for path, var in nnx.to_flat_state(nnx.state(model)):
         leaf = str(path[-1])
         key = torch_key(path)
-        out[key] = np.ascontiguousarray(_to_torch(leaf, np.asarray(var.get_value())))
+        out[key] = np.array(_to_torch(leaf, np.asarray(var.get_value())), order="C")  # (ascontiguousarray makes 0-d 1-d)
         if leaf == "mean":
             out[key.replace("running_mean", "num_batches_tracked")] = np.array(0, np.int64)
     return out

@@ -99,3 +99,19 @@ def test_saved_config_keeps_the_variant_and_batched_and_exported_matching_agree(
     out = exp.call(p0.image, p1.image, p0.mask, p1.mask, p0.scale, p1.scale)
     v = np.asarray(out["valid"])
     np.testing.assert_allclose(np.asarray(out["keypoints0"])[v], one.keypoints0, atol=1e-3)
+
+
+@pytest.mark.parametrize("interaction", ["cfi", "loftr"])
+def test_aspan_model_saves_and_loads(tmp_path, interaction):
+    """An aspan model (layer norms with `affine`, the scalar temperatures) round-trips through
+    model.npz with its config, as train.py writes it."""
+    from adamatcher_jax.convert import export_official, load_official
+
+    model = AdaMatcher(tiny(attention="aspan", interaction=interaction, aspan_block_order="released"), rngs=nnx.Rngs(2))
+    save_npz(model, tmp_path / "m.npz")
+    back = load_official(tmp_path / "m.npz")
+    assert back.cfg == model.cfg
+    a, b = export_official(model), export_official(back)
+    assert a.keys() == b.keys() and any(k.endswith("attention.temp") for k in a)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)

@@ -201,6 +201,7 @@ def aspan_attn(request):
     return dict(z=z, order=order, out=out, levels=levels, grads=grads, hw0=hw0)
 
 
+@pytest.mark.slow
 def test_aspan_attention_levels_equal_the_original(aspan_attn):
     """Global, middle and fine messages (the released block order or the undone one), the fused
     output, the sample positions and (with masks) their validity."""
@@ -220,12 +221,14 @@ def test_aspan_attention_levels_equal_the_original(aspan_attn):
         assert lv.valid_fine is None
 
 
+@pytest.mark.slow
 def test_aspan_attention_gradients_equal_the_original(aspan_attn):
     z, order = aspan_attn["z"], aspan_attn["order"]
     for g, n in zip(aspan_attn["grads"], ("query", "key", "value"), strict=True):
         np.testing.assert_allclose(channels_first(g), _pick(z, f"attn/grad_{n}", order)[0], atol=ATOL, err_msg=n)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("order", ORDERS)
 @pytest.mark.parametrize("name", ASPAN_LAYER)
 def test_aspan_layer_equals_the_original(name, order):
@@ -272,6 +275,7 @@ def aspan_transformer(request):
     return z, request.param, out, d
 
 
+@pytest.mark.slow
 def test_aspan_flow_initializer_equals_the_original(aspan_transformer):
     z, _, out, d = aspan_transformer
     f0, f1, ff0, ff1, trace, (dec0, dec1) = out.init
@@ -289,6 +293,7 @@ def test_aspan_flow_initializer_equals_the_original(aspan_transformer):
         np.testing.assert_allclose(channels_first(ours), z[f"ini/{key}"][0].reshape(ours.shape[1], -1), atol=ATOL, err_msg=key)
 
 
+@pytest.mark.slow
 def test_aspan_transformer_equals_the_original(aspan_transformer):
     """The whole coarse transformer with masks: every span layer's outputs and flows, the final
     features and the flow lists (the README's tolerance for two span layers: 2e-4)."""
@@ -309,6 +314,7 @@ def test_aspan_transformer_equals_the_original(aspan_transformer):
     np.testing.assert_allclose(out.flows1, z[f"{order}/out/flow_list1"][:, 0].reshape(out.flows1.shape), atol=2e-4)
 
 
+@pytest.mark.slow
 def test_aspan_block_orders_differ_where_the_quirk_moves_messages(aspan_transformer):
     """The two variants are different computations (the fixture holds both): a port that ignored
     `block_order` would pass only one of the comparisons above."""
@@ -334,6 +340,7 @@ def test_aspan_flow_loss_equals_the_original():
     np.testing.assert_allclose(flow_loss(f0, f1, *pad, hw0, hw1, flow_weight=0.1, valid=valid)[0], total, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_aspan_layer_attention_reads_the_stopped_flow():
     """As the original (`flow0.detach()`), the flow head learns only from the flow loss: the
     layer's features do not depend on the flow head's weights through the sample positions, the
@@ -359,6 +366,7 @@ def test_aspan_layer_attention_reads_the_stopped_flow():
         assert (head == 0.0) == expect_zero, (which, head)
 
 
+@pytest.mark.slow
 def test_aspanformer_checkpoint_loads_into_the_loftr_interaction():
     """ASpanFormer's coarse transformer under its checkpoint names (`loftr_coarse.*`, also with
     Lightning's `matcher.` prefix) loads into interaction="loftr", attention="aspan" and computes
