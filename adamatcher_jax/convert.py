@@ -157,8 +157,9 @@ def _original_to_ours(w: np.ndarray, shape: tuple) -> np.ndarray:
 
 def original_names(module: nnx.Module) -> dict[str, str]:
     """{original key: our parameter path} for a module whose parameters are named after the
-    original's (`merge_f_0` for `merge_f.0`, `kernel` for `weight`, other leaves as they are):
-    the name table of `ASpanTransformer` and its parts (ASpanFormer's `loftr_coarse`)."""
+    original's (`merge_f_0` for `merge_f.0`, `kernel` and LayerNorm `scale` for `weight`, other
+    leaves as they are): the name tables of `ASpanTransformer` and of the LoFTR interaction's
+    `QuadtreeBlock` layers (ASpanFormer's and QuadTree-LoFTR's `loftr_coarse`)."""
     out = {}
     for path, _ in nnx.to_flat_state(nnx.state(module, nnx.Param)):
         segs = [str(p) for p in path]
@@ -166,7 +167,7 @@ def original_names(module: nnx.Module) -> dict[str, str]:
         for seg in segs[:-1]:
             m = _SEQ.match(seg)
             orig.append(f"{m.group(1)}.{m.group(2)}" if m else seg)
-        orig.append("weight" if segs[-1] == "kernel" else segs[-1])
+        orig.append("weight" if segs[-1] in ("kernel", "scale") else segs[-1])
         out[".".join(orig)] = ".".join(segs)
     return out
 
@@ -214,6 +215,16 @@ def load_renamed(
     return module
 
 
+def _coarse_state(state_dict, source: str):
+    """(the state dict without Lightning's `matcher.` prefix, "loftr_coarse."), or a
+    CheckpointError when it holds no coarse transformer."""
+    sd = {k[len("matcher.") :] if k.startswith("matcher.") else k: v for k, v in state_dict.items()}
+    prefix = "loftr_coarse."
+    if not any(k.startswith(prefix) for k in sd):
+        raise CheckpointError(f"{source} has no '{prefix}*' keys (the coarse transformer)")
+    return sd, prefix
+
+
 def load_aspanformer(model: AdaMatcher, state_dict: Mapping[str, np.ndarray], *, source: str = "ASpanFormer state dict") -> AdaMatcher:
     """ASpanFormer's coarse transformer (`loftr_coarse.*` of its released checkpoints, also under
     Lightning's `matcher.` prefix) into a model with interaction="loftr", attention="aspan" (in
@@ -224,17 +235,31 @@ def load_aspanformer(model: AdaMatcher, state_dict: Mapping[str, np.ndarray], *,
     inter = getattr(model, "feature_interaction", None)
     if getattr(inter, "aspan", None) is None or not hasattr(inter, "transformer"):
         raise ValueError("load_aspanformer needs a model with interaction='loftr' and attention='aspan'")
-    sd = {k[len("matcher.") :] if k.startswith("matcher.") else k: v for k, v in state_dict.items()}
-    prefix = "loftr_coarse."
-    if not any(k.startswith(prefix) for k in sd):
-        raise CheckpointError(f"{source} has no '{prefix}*' keys (ASpanFormer's coarse transformer)")
+    sd, prefix = _coarse_state(state_dict, source)
     want = np.asarray(_sample_offsets(inter.aspan.nsample[1]))
     for k, v in sd.items():
         if k.startswith(prefix) and k.endswith("sample_offset") and not np.array_equal(np.asarray(v), want):
             raise CheckpointError(f"{source}: {k} is not the {inter.aspan.nsample[1]}x{inter.aspan.nsample[1]} sample grid of this config")
-    return load_renamed(
-        inter.transformer, sd, original_names(inter.transformer), prefix=prefix, source=source, constants=("sample_offset",)
-    )
+    load_renamed(inter.transformer, sd, original_names(inter.transformer), prefix=prefix, source=source, constants=("sample_offset",))
+    return model
+
+
+def load_quadtree_loftr(
+    model: AdaMatcher, state_dict: Mapping[str, np.ndarray], *, source: str = "QuadTree-LoFTR state dict"
+) -> AdaMatcher:
+    """QuadTree-LoFTR's coarse transformer (`loftr_coarse.layers.{i}.*`: QuadtreeBlock norms,
+    attention, MLP with its depth-wise conv) into a model with interaction="loftr",
+    attention="quadtree" (in place)."""
+    from .nn.quadtree import QuadtreeBlock
+
+    inter = getattr(model, "feature_interaction", None)
+    layers = getattr(inter, "layers", None)
+    if getattr(inter, "aspan", 1) is not None or not layers or not isinstance(layers[0], QuadtreeBlock):
+        raise ValueError("load_quadtree_loftr needs a model with interaction='loftr' and attention='quadtree'")
+    sd, prefix = _coarse_state(state_dict, source)
+    table = {k: v for k, v in original_names(inter).items() if k.startswith("layers.")}
+    load_renamed(inter, sd, table, prefix=prefix, source=source)
+    return model
 
 
 def export_official(model: AdaMatcher) -> dict[str, np.ndarray]:

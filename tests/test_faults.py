@@ -266,3 +266,28 @@ def test_a_full_disk_prints_one_line_and_keeps_the_previous_checkpoint(photos, t
         assert ("no checkpoint was written yet" if not intact else f"checkpoint {intact[-1]} is the newest intact one") in err[0]
         assert sorted(p.name for p in (run / "checkpoints").iterdir()) == intact  # nothing half-written left
         assert not list(run.glob("model.npz*"))  # no partial weights file either
+
+
+def test_each_process_writes_its_own_orbax_log(tmp_path, monkeypatch):
+    """The processes of a multi-process run share the run directory: each diverts orbax's stderr
+    to its own file (a shared one let one process delete it while another read it, which stopped
+    that process mid-run and left the other waiting in a collective), and a log that vanished
+    meanwhile is nothing to pass on, not an error."""
+    import jax
+
+    from adamatcher_jax.training.checkpoint import Checkpointer
+
+    ck = Checkpointer(tmp_path / "checkpoints")
+    assert ck._log() == tmp_path / "orbax_errors.log"
+    monkeypatch.setattr(jax, "process_count", lambda: 2)
+    names = set()
+    for i in (0, 1):
+        monkeypatch.setattr(jax, "process_index", lambda i=i: i)
+        names.add(ck._log().name)
+    assert names == {"orbax_errors.0.log", "orbax_errors.1.log"}
+
+    class Vanishing(type(tmp_path)):  # there when asked, gone when read: another process removed it
+        def exists(self, **kw):
+            return True
+
+    Checkpointer._pass_on(Vanishing(tmp_path / "removed_meanwhile.log"), 0)

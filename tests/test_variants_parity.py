@@ -400,3 +400,79 @@ def test_aspanformer_checkpoint_loads_into_the_loftr_interaction():
         load_aspanformer(model, {"backbone.conv1.weight": np.zeros(1)})
     with pytest.raises(ValueError, match="interaction='loftr' and attention='aspan'"):
         load_aspanformer(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), sd)
+
+
+def _quadtree_loftr_state_dict(d: int, layers: int, rng) -> dict:
+    """A state dict with QuadTree-LoFTR's coarse-transformer names and shapes, read from its code
+    (`FeatureMatching/src/loftr/loftr_module/transformer.py`: QuadtreeBlock = norm1, attn
+    (QuadtreeAttention: 1x1-conv q/k/v without bias, py_att.weight [3], proj), norm2, mlp (fc1 to 4d,
+    DWConv 3x3 depth-wise with bias, fc2)); random values."""
+    shapes = {
+        "norm1.weight": (d,), "norm1.bias": (d,),
+        "attn.q_proj.weight": (d, d, 1, 1), "attn.k_proj.weight": (d, d, 1, 1), "attn.v_proj.weight": (d, d, 1, 1),
+        "attn.py_att.weight": (3,), "attn.proj.weight": (d, d), "attn.proj.bias": (d,),
+        "norm2.weight": (d,), "norm2.bias": (d,),
+        "mlp.fc1.weight": (4 * d, d), "mlp.fc1.bias": (4 * d,),
+        "mlp.dwconv.dwconv.weight": (4 * d, 1, 3, 3), "mlp.dwconv.dwconv.bias": (4 * d,),
+        "mlp.fc2.weight": (d, 4 * d), "mlp.fc2.bias": (d,),
+    }  # fmt: skip
+    ones = ("norm1.weight", "norm2.weight")  # norm scales around 1
+    return {
+        f"loftr_coarse.layers.{i}.{k}": rng.normal(0, 0.2, s) + (1.0 if k in ones else 0.0)
+        for i in range(layers)
+        for k, s in shapes.items()
+    }
+
+
+@pytest.mark.slow
+def test_quadtree_loftr_checkpoint_loads_into_the_loftr_interaction():
+    """QuadTree-LoFTR's coarse weights under their checkpoint names load into
+    interaction="loftr", attention="quadtree" (8 QuadtreeBlocks, every key used): the block's
+    attention is the original module (fixture), and the block is x + attn(norm1(x), norm1(t)), then
+    x + fc2(GELU(dwconv(ReLU(fc1(norm2(x)))))) (a NumPy reference written here from the original's
+    code)."""
+    import math
+
+    from flax import nnx
+
+    from adamatcher_jax import AdaMatcher, tiny
+    from adamatcher_jax.convert import CheckpointError, load_quadtree_loftr
+
+    erf = np.vectorize(math.erf)
+
+    z = _load(QUADTREE[0])
+    c, nh = z["in/x"].shape[-1], int(z["meta/nhead"])
+    hw = tuple(int(v) for v in z["meta/grid_hw"])
+    model = AdaMatcher(tiny(interaction="loftr", attention="quadtree", nhead=nh), rngs=nnx.Rngs(0))
+    sd = _quadtree_loftr_state_dict(c, 8, np.random.default_rng(0))
+    for k, v in _params(z).items():  # layer 0's attention: the fixture's
+        sd[f"loftr_coarse.layers.0.attn.{k}"] = v
+    load_quadtree_loftr(model, {"matcher." + k: v for k, v in sd.items()})
+    block = model.feature_interaction.layers[0]
+    x, t = (jnp.asarray(z[f"in/{n}"][0], jnp.float32) for n in ("x", "target"))
+    with jax.default_matmul_precision(HIGHEST):
+        np.testing.assert_allclose(jax.jit(lambda a, b: block.attn(a, b, hw, hw))(x, t), z["out/module_out"][0], atol=2e-5, rtol=1e-5)
+        got, att = jax.jit(lambda a, b: (block(a, b, grids=(hw, hw)), block.attn(block.norm1(a), block.norm1(b), hw, hw)))(x, t)
+
+    p = {k[len("loftr_coarse.layers.0.") :]: v for k, v in sd.items() if k.startswith("loftr_coarse.layers.0.")}
+
+    def ln(a, w, b):
+        m = a.mean(-1, keepdims=True)
+        return (a - m) / np.sqrt(((a - m) ** 2).mean(-1, keepdims=True) + 1e-5) * w + b
+
+    y = np.asarray(x, np.float64) + np.asarray(att, np.float64)
+    h = np.maximum(ln(y, p["norm2.weight"], p["norm2.bias"]) @ p["mlp.fc1.weight"].T + p["mlp.fc1.bias"], 0).reshape(*hw, -1)
+    hp = np.pad(h, ((1, 1), (1, 1), (0, 0)))
+    k = p["mlp.dwconv.dwconv.weight"][:, 0]  # [4d, 3, 3]
+    dw = sum(hp[i : i + hw[0], j : j + hw[1]] * k[:, i, j] for i in range(3) for j in range(3)) + p["mlp.dwconv.dwconv.bias"]
+    g = 0.5 * dw * (1 + erf(dw / np.sqrt(2)))
+    want = y + g.reshape(-1, g.shape[-1]) @ p["mlp.fc2.weight"].T + p["mlp.fc2.bias"]
+    np.testing.assert_allclose(got, want, atol=1e-4, rtol=1e-4)
+    # the interaction runs its 8 blocks as (self, cross) pairs, masks honoured
+    m = jnp.arange(hw[0] * hw[1]) % hw[1] < hw[1] - 3
+    inter = jax.jit(lambda a, b: model.feature_interaction(a, b, hw, hw, m, m))(x, t)
+    assert np.isfinite(np.asarray(inter.y0)).all() and inter.y1.shape == x.shape
+    with pytest.raises(CheckpointError, match=r"unexpected keys \(1\): loftr_coarse.layers.8.norm1.weight"):
+        load_quadtree_loftr(model, {**sd, "loftr_coarse.layers.8.norm1.weight": np.ones(c)})
+    with pytest.raises(ValueError, match="interaction='loftr' and attention='quadtree'"):
+        load_quadtree_loftr(AdaMatcher(tiny(attention="quadtree"), rngs=nnx.Rngs(0)), sd)

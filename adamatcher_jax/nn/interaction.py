@@ -16,6 +16,7 @@ from ..matching.position import sine_position_table
 from .aspanformer import ASpanLayer, ASpanOptions, ASpanTransformer, FlowInitializer, global_pooling
 from .attention import AttentionOptions, EncoderLayer, TransformerDecoder, split_key
 from .layers import conv, linear
+from .quadtree import QuadtreeBlock
 
 
 class InteractionOutput(NamedTuple):
@@ -216,7 +217,8 @@ class LoFTRInteraction(nnx.Module):
 
     With `aspan` it is ASpanFormer's coarse transformer itself (`aspanformer.ASpanTransformer`:
     the flow initializer and `layers` span layers, no self layers); `convert.load_aspanformer`
-    loads the released model's `loftr_coarse` weights into it."""
+    loads the released model's `loftr_coarse` weights into it. With quadtree attention its layers
+    are QuadTree-LoFTR's (`quadtree.QuadtreeBlock`; `convert.load_quadtree_loftr`)."""
 
     def __init__(
         self,
@@ -229,10 +231,13 @@ class LoFTRInteraction(nnx.Module):
         aspan: ASpanOptions | None = None,
     ):
         self.aspan = aspan
+        opts = attention or AttentionOptions()
         if aspan is not None:
             self.transformer = ASpanTransformer(d, d // 2, nhead, rngs=rngs, init_layers=2, layers=layers, opts=aspan)
+        elif opts.kind == "quadtree":  # QuadTree-LoFTR's layers
+            self.layers = nnx.List([QuadtreeBlock(d, nhead, opts.quadtree_topk, rngs=rngs) for _ in range(2 * layers)])
         else:
-            self.layers = _pairs(d, nhead, layers, attention or AttentionOptions(), rngs)
+            self.layers = _pairs(d, nhead, layers, opts, rngs)
 
     def __call__(self, x0, x1, hw0, hw1, m0, m1, key=None) -> InteractionOutput:
         del key  # no dropout

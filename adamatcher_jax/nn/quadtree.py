@@ -19,7 +19,10 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from flax import nnx
 from jax import lax
+
+from .layers import layer_norm, linear
 
 NEG = -1e30  # logit of a masked key (finite: a query with no valid key gets a uniform, not NaN, row)
 
@@ -150,3 +153,70 @@ def quadtree_levels(q, k, v, q_hw, kv_hw, q_mask=None, kv_mask=None, *, topk=(16
     if q_mask is not None:
         out = out * q_mask[:, None, None].astype(out.dtype)
     return out, messages, selected
+
+
+class _LevelWeights(nnx.Module):
+    """`QTAttB`'s only parameter, `weight` [levels] (coarsest first, N(0, 1))."""
+
+    def __init__(self, levels: int, *, rngs: nnx.Rngs):
+        self.weight = nnx.Param(jax.random.normal(rngs.params(), (levels,), jnp.float32))
+
+
+class QuadtreeAttentionModule(nnx.Module):
+    """QuadTree-LoFTR's `QuadtreeAttention`: q / k / v projections without bias, QTAttB, an
+    output Linear with bias. Parameter names follow the original (`py_att.weight`, `proj`)."""
+
+    def __init__(self, d: int, nhead: int, topk: tuple[int, ...], *, rngs: nnx.Rngs):
+        self.nhead, self.topk = nhead, tuple(topk)
+        self.q_proj = linear(d, d, rngs=rngs)
+        self.k_proj = linear(d, d, rngs=rngs)
+        self.v_proj = linear(d, d, rngs=rngs)
+        self.py_att = _LevelWeights(len(self.topk) + 1, rngs=rngs)
+        self.proj = linear(d, d, bias=True, rngs=rngs)
+
+    def __call__(self, x, target, q_hw, kv_hw, x_mask=None, target_mask=None):
+        def heads(t):
+            return t.reshape(*t.shape[:-1], self.nhead, -1)
+
+        o = quadtree_attention(
+            heads(self.q_proj(x)), heads(self.k_proj(target)), heads(self.v_proj(target)), q_hw, kv_hw, x_mask, target_mask,
+            topk=self.topk, level_weights=self.py_att.weight[...],
+        )  # fmt: skip
+        return self.proj(o.reshape(*o.shape[:-2], -1))
+
+
+class QuadtreeBlock(nnx.Module):
+    """QuadTree-LoFTR's coarse layer (`QuadtreeBlock`): x + attn(norm1(x), norm1(target)), then
+    x + mlp(norm2(x)) with mlp = fc2(GELU(depth-wise 3x3 conv(ReLU(fc1(.))))) at 4x width. The
+    LoFTR interaction with attention="quadtree" is made of these, so QuadTree-LoFTR's
+    `loftr_coarse` weights load into it (`convert.load_quadtree_loftr`). Unlike the original,
+    masks are honoured (the original ignores them) and the two grids may differ in size."""
+
+    def __init__(self, d: int, nhead: int, topk: tuple[int, ...], *, rngs: nnx.Rngs, mlp_ratio: int = 4):
+        self.norm1 = layer_norm(d, rngs=rngs)
+        self.attn = QuadtreeAttentionModule(d, nhead, topk, rngs=rngs)
+        self.norm2 = layer_norm(d, rngs=rngs)
+        self.mlp = _QuadtreeMlp(d, mlp_ratio * d, rngs=rngs)
+
+    def __call__(self, x, source, x_mask=None, source_mask=None, *, grids, short: bool = False):
+        del short
+        (q_hw, kv_hw) = grids
+        x = x + self.attn(self.norm1(x), self.norm1(source), q_hw, kv_hw, x_mask, source_mask)
+        return x + self.mlp(self.norm2(x), q_hw)
+
+
+class _QuadtreeMlp(nnx.Module):
+    def __init__(self, d: int, hidden: int, *, rngs: nnx.Rngs):
+        self.fc1 = linear(d, hidden, bias=True, rngs=rngs)
+        self.dwconv = _DWConv(hidden, rngs=rngs)
+        self.fc2 = linear(hidden, d, bias=True, rngs=rngs)
+
+    def __call__(self, x, hw):
+        h = jax.nn.relu(self.fc1(x))
+        h = self.dwconv.dwconv(h.reshape(1, *hw, -1)).reshape(h.shape)
+        return self.fc2(jax.nn.gelu(h, approximate=False))
+
+
+class _DWConv(nnx.Module):
+    def __init__(self, d: int, *, rngs: nnx.Rngs):
+        self.dwconv = nnx.Conv(d, d, (3, 3), padding=((1, 1), (1, 1)), feature_group_count=d, use_bias=True, rngs=rngs)

@@ -143,6 +143,13 @@ class Checkpointer:
             self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False)
         )
 
+    def _log(self) -> Path:
+        """Where orbax's stderr goes during a save or restore: RUN/orbax_errors.log, one file per
+        process in a multi-process run (they share the run directory; one shared file let a
+        process delete it while another was reading it, which failed that process mid-run)."""
+        name = "orbax_errors.log" if jax.process_count() == 1 else f"orbax_errors.{jax.process_index()}.log"
+        return self.directory.parent / name
+
     def latest_step(self):
         return self.manager.latest_step()
 
@@ -152,7 +159,7 @@ class Checkpointer:
     def save(self, step: int, state, data_state: dict, config: dict):
         """Write checkpoint `step`. A failure (a full disk, say) raises CheckpointWriteError with one
         line, after removing what was half written, so that no later run reads it."""
-        log = self.directory.parent / "orbax_errors.log"
+        log = self._log()
         start = log.stat().st_size if log.exists() else 0
         try:
             with _stderr_to(log):
@@ -193,6 +200,13 @@ class Checkpointer:
     @staticmethod
     def _pass_on(log: Path, start: int) -> None:
         """What a successful orbax call printed (warnings) goes to the terminal after all."""
+        try:
+            Checkpointer._pass_on_unguarded(log, start)
+        except FileNotFoundError:  # removed meanwhile: nothing left to pass on
+            pass
+
+    @staticmethod
+    def _pass_on_unguarded(log: Path, start: int) -> None:
         if log.exists() and log.stat().st_size == 0:
             log.unlink()  # nothing was printed
         elif log.exists() and log.stat().st_size > start:
@@ -239,7 +253,7 @@ class Checkpointer:
                     f"checkpoint {path} was written with a different '{k}' config:\n saved:   {saved_cfg.get(k)}\n current: {config.get(k)}"
                 )
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state_like)
-        log = self.directory.parent / "orbax_errors.log"
+        log = self._log()
         start = log.stat().st_size if log.exists() else 0
         failure = None
         try:
