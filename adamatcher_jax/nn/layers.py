@@ -89,11 +89,11 @@ def _space_to_depth_conv(x, w, padding, precision, preferred_element_type):
     )
 
 
-def _stride2_direct(x, w, padding, precision, preferred_element_type):
+def _direct(x, w, stride, padding, precision, preferred_element_type):
     return lax.conv_general_dilated(
         x,
         w,
-        (2, 2),
+        (stride, stride),
         ((padding, padding), (padding, padding)),
         dimension_numbers=("NHWC", "HWIO", "NHWC"),
         precision=precision,
@@ -101,24 +101,28 @@ def _stride2_direct(x, w, padding, precision, preferred_element_type):
     )
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
-def _stride2_conv(x, w, padding, precision, preferred_element_type):
-    return _stride2_direct(x, w, padding, precision, preferred_element_type)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5))
+def _conv(x, w, stride, padding, precision, preferred_element_type):
+    """XLA's convolution and input gradient; the weight gradient of `strided_conv` / `same_conv`."""
+    return _direct(x, w, stride, padding, precision, preferred_element_type)
 
 
-def _stride2_conv_fwd(x, w, padding, precision, preferred_element_type):
-    return _stride2_conv(x, w, padding, precision, preferred_element_type), (x, w)
+def _conv_fwd(x, w, stride, padding, precision, preferred_element_type):
+    return _conv(x, w, stride, padding, precision, preferred_element_type), (x, w)
 
 
-def _stride2_conv_bwd(padding, precision, preferred_element_type, res, g):
+def _conv_bwd(stride, padding, precision, preferred_element_type, res, g):
     x, w = res
-    _, vjp_x = jax.vjp(lambda x_: _stride2_direct(x_, w, padding, precision, preferred_element_type), x)  # XLA's own
-    # linear in w: the vjp at any point is the weight gradient
-    _, vjp_w = jax.vjp(lambda w_: _space_to_depth_conv(x, w_, padding, precision, preferred_element_type), w)
-    return vjp_x(g)[0], vjp_w(g)[0].astype(w.dtype)
+    _, vjp_x = jax.vjp(lambda x_: _direct(x_, w, stride, padding, precision, preferred_element_type), x)  # XLA's own
+    if stride == 2:  # linear in w: the vjp at any point is the weight gradient
+        _, vjp_w = jax.vjp(lambda w_: _space_to_depth_conv(x, w_, padding, precision, preferred_element_type), w)
+        dw = vjp_w(g)[0]
+    else:
+        dw = _taps_weight_grad(x, g, w.shape[0], padding, precision, preferred_element_type)
+    return vjp_x(g)[0], dw.astype(w.dtype)
 
 
-_stride2_conv.defvjp(_stride2_conv_fwd, _stride2_conv_bwd)
+_conv.defvjp(_conv_fwd, _conv_bwd)
 
 
 def strided_conv(lhs, rhs, window_strides, padding, **kw):
@@ -132,7 +136,7 @@ def strided_conv(lhs, rhs, window_strides, padding, **kw):
     sym = not isinstance(padding, str) and all(tuple(q) == (p, p) for q in padding)
     if lhs.ndim != 4 or rhs.shape[1] != k or k % 2 == 0 or tuple(window_strides) != (2, 2) or not sym or not _plain(kw):
         return lax.conv_general_dilated(lhs, rhs, window_strides, padding, **kw)
-    return _stride2_conv(lhs, rhs, p, kw.get("precision"), kw.get("preferred_element_type"))
+    return _conv(lhs, rhs, 2, p, kw.get("precision"), kw.get("preferred_element_type"))
 
 
 def _taps_weight_grad(x, g, k: int, padding: int, precision, preferred_element_type):
@@ -162,37 +166,6 @@ def _taps_weight_grad(x, g, k: int, padding: int, precision, preferred_element_t
     return jnp.stack(taps).reshape(k, k, c, o)
 
 
-def _same_direct(x, w, padding, precision, preferred_element_type):
-    return lax.conv_general_dilated(
-        x,
-        w,
-        (1, 1),
-        ((padding, padding), (padding, padding)),
-        dimension_numbers=("NHWC", "HWIO", "NHWC"),
-        precision=precision,
-        preferred_element_type=preferred_element_type,
-    )
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
-def _same_conv(x, w, padding, precision, preferred_element_type):
-    return _same_direct(x, w, padding, precision, preferred_element_type)
-
-
-def _same_conv_fwd(x, w, padding, precision, preferred_element_type):
-    return _same_conv(x, w, padding, precision, preferred_element_type), (x, w)
-
-
-def _same_conv_bwd(padding, precision, preferred_element_type, res, g):
-    x, w = res
-    _, vjp_x = jax.vjp(lambda x_: _same_direct(x_, w, padding, precision, preferred_element_type), x)  # XLA's own
-    dw = _taps_weight_grad(x, g, w.shape[0], padding, precision, preferred_element_type)
-    return vjp_x(g)[0], dw.astype(w.dtype)
-
-
-_same_conv.defvjp(_same_conv_fwd, _same_conv_bwd)
-
-
 def same_conv(lhs, rhs, window_strides, padding, **kw):
     """`lax.conv_general_dilated` (same arguments) of a stride-1 k x k kernel (k odd, NHWC x HWIO,
     padding k // 2): the same forward (XLA's convolution, bitwise) and input gradient, with the
@@ -206,7 +179,7 @@ def same_conv(lhs, rhs, window_strides, padding, **kw):
     sym = not isinstance(padding, str) and all(tuple(q) == (p, p) for q in padding)
     if lhs.ndim != 4 or rhs.shape[1] != k or k % 2 == 0 or tuple(window_strides) != (1, 1) or not sym or not _plain(kw):
         return lax.conv_general_dilated(lhs, rhs, window_strides, padding, **kw)
-    return _same_conv(lhs, rhs, p, kw.get("precision"), kw.get("preferred_element_type"))
+    return _conv(lhs, rhs, 1, p, kw.get("precision"), kw.get("preferred_element_type"))
 
 
 def linear(cin: int, cout: int, *, bias: bool = False, rngs: nnx.Rngs) -> nnx.Linear:
