@@ -220,6 +220,33 @@ def cmd_reconstruct(args) -> int:
     return 0
 
 
+def cmd_localize(args) -> int:
+    from .sfm.localize import LocalizationError, LocalizeSettings, localize
+
+    _say(f"adamatcher-jax localize: {args.queries} in {args.recon_dir} -> {args.out}")
+    settings = LocalizeSettings(
+        weights=args.weights,
+        top=args.top,
+        resize=args.resize,
+        intrinsics=args.intrinsics,
+        sift=True if args.sift else None,
+        images=args.images,
+        pairs=args.pairs,
+        radius=args.radius,
+        min_inliers=args.min_inliers,
+    )
+    try:
+        report = localize(args.recon_dir, args.queries, args.out, settings, log=_say, progress=not args.no_progress)
+    except LocalizationError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(
+        f"localised {report['localized']} / {report['queries_in']} queries ({report['seconds_per_query']:.1f} s per query) "
+        f"-> {args.out}/poses.txt, localization.json, reconstruction.html"
+    )
+    return 0 if report["localized"] else 1
+
+
 def cmd_match_pairs(args) -> int:
     from . import io
 
@@ -512,6 +539,26 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--num-processes", type=_positive("--num-processes"), help="number of processes")
     r.add_argument("--process-id", type=int, help="index of this process in [0, num-processes)")
     r.set_defaults(func=cmd_reconstruct)
+
+    lo = sub.add_parser("localize", help="camera poses of new photos against a reconstruction (pycolmap absolute pose)")
+    lo.add_argument("recon_dir", help="OUT_DIR of a finished `reconstruct` run")
+    lo.add_argument("queries", help="a folder of query photos, or one photo")
+    lo.add_argument("out", help="output folder: poses.txt (hloc's format), localization.json, reconstruction.html")
+    lo.add_argument("--weights", help=WEIGHTS_HELP + " (default: the reconstruction's)")
+    lo.add_argument("--top", type=int, default=5, help="database images matched per query, the most co-visible (0: all; default 5)")
+    lo.add_argument(
+        "--resize", type=_positive("--resize"), default=None, help="longest side of the model input (default: the reconstruction's)"
+    )
+    lo.add_argument(
+        "--intrinsics", help="the queries' intrinsics: a 3x3 K for all, or lines 'NAME fx fy cx cy' (default: EXIF, else estimated)"
+    )
+    lo.add_argument("--sift", action="store_true", help="OpenCV SIFT matches instead of the model")
+    lo.add_argument("--images", help="the reconstruction's image folder, if it moved")
+    lo.add_argument("--pairs", help="lines 'query database_image' instead of the co-visibility choice")
+    lo.add_argument("--radius", type=float, default=None, help="2D-3D attachment radius, model-input px (default: the merge radius)")
+    lo.add_argument("--min-inliers", type=int, default=30, help="fewer pose inliers: reported as not localised (default 30)")
+    lo.add_argument("--no-progress", action="store_true", help="no progress bar")
+    lo.set_defaults(func=cmd_localize)
 
     e = sub.add_parser("eval", help="evaluate on a benchmark (homography index, HPatches, pose pairs, MegaDepth, ScanNet)")
     e.add_argument("benchmark", choices=BENCHMARKS)

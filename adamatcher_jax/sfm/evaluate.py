@@ -74,3 +74,28 @@ def pose_errors(cams: dict[str, dict], gt: dict[str, np.ndarray]) -> dict:
         err = np.linalg.norm((s * (R @ Cr.T)).T + t - Cg, axis=1) / extent
         out["centre_error_fraction"] = {"median": float(np.median(err)), "max": float(np.max(err))}
     return out
+
+
+def localization_errors(cams: dict[str, dict], queries: dict[str, dict], gt: dict[str, np.ndarray]) -> dict[str, dict]:
+    """Errors of localised query poses against the truth: the model is aligned to the ground truth
+    by the similarity of its registered database cameras' centres (`umeyama`, >= 3 of them), the
+    query's pose carried through it. `cams`: the database cameras (`colmap.cameras`); `queries`:
+    name -> {"R", "t"} (world to camera in the model's frame); `gt`: name -> 4x4 world-to-camera.
+    Returns name -> {rotation_deg, position (ground-truth units), position_fraction (of the extent
+    of the true centres)}."""
+    names = sorted(set(cams) & set(gt))
+    if len(names) < 3:
+        raise ValueError(f"aligning the model to the ground truth needs 3 registered cameras with known poses, got {len(names)}")
+    Cg = np.array([-gt[n][:3, :3].T @ gt[n][:3, 3] for n in names])
+    s, Ra, ta = umeyama(np.array([cams[n]["centre"] for n in names]), Cg)
+    all_c = np.array([-g[:3, :3].T @ g[:3, 3] for g in gt.values()])
+    extent = max(float(np.linalg.norm(all_c[:, None] - all_c[None], axis=-1).max()), 1e-12)
+    out = {}
+    for q, p in queries.items():
+        R, t = np.asarray(p["R"], float), np.asarray(p["t"], float)
+        c = s * Ra @ (-R.T @ t) + ta  # the query's centre in the ground truth's frame
+        c_true = -gt[q][:3, :3].T @ gt[q][:3, 3]
+        rot = rotation_angle_deg((R @ Ra.T) @ gt[q][:3, :3].T)  # x_model = Ra^T (x_gt - ta) / s
+        d = float(np.linalg.norm(c - c_true))
+        out[q] = {"rotation_deg": rot, "position": d, "position_fraction": d / extent}
+    return out

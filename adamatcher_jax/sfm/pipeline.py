@@ -7,7 +7,8 @@
 What lands in OUT_DIR (see `docs/RECONSTRUCTION.md`): `pairs.txt`, `matches/` (one .npz per
 matched pair: the resume state), `database.db` (COLMAP), `sparse/0` (the largest model;
 `sparse/1`, ... any others), `points.ply`, `features.h5` + `matches.h5` (hloc's layout),
-`summary.json`, `reconstruction.png`, `run.json` (the settings, to resume or refuse) and, with
+`summary.json`, `reconstruction.png`, `reconstruction.html` (an interactive 3D view, `view3d.py`),
+`run.json` (the settings, to resume or refuse) and, with
 co-visibility screening, `screening.json` (the screened pairs, read back on resume).
 """
 
@@ -39,6 +40,7 @@ OUR_FILES = (
     "matches.h5",
     "summary.json",
     "reconstruction.png",
+    "reconstruction.html",
     "run.json",
     "screening.json",
 )
@@ -383,8 +385,13 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
 
     title = f"{images_dir.name}: {stats['registered']} / {len(names)} images registered, {stats['points3D']} points"
     save_rgb(out / "reconstruction.png", top_view(cams, colmap.points(rec), title=title))
+    if rec is not None:
+        from .view3d import write_html
+
+        write_html(out / "reconstruction.html", rec, images_dir, title=title)
     seconds["total"] = time.perf_counter() - t_all
     summary = {
+        "images_dir": str(images_dir.resolve()),
         "images_in": len(names),
         "images_skipped": skipped,
         "pairs": len(pairs),
