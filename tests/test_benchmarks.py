@@ -269,6 +269,25 @@ def test_reconstruction_benchmark_scores_both_sift_pipelines(tmp_path, monkeypat
     assert "| fountain-P11+Herz-Jesus-P8 (fountain-P11) | sift | 10 / 10 |" in mod.table(mixed)
 
 
+def test_localization_benchmark_localises_held_out_photos_with_sift(tmp_path):
+    """benchmarks/localization.py with SIFT on Herz-Jesus-P8 (eight images: six reconstructed, two
+    held out): both held-out photos localised with small errors against the ground truth; JSON
+    and table written."""
+    pytest.importorskip("pycolmap")
+    from .conftest import DATA
+
+    require(DATA / "pose" / "strecha")
+    mod = _load("localization")
+    assert mod.held_out([f"{i}.jpg" for i in range(8)]) == ["2.jpg", "5.jpg"]
+    out = tmp_path / "loc"
+    assert mod.main(["--scenes", "Herz-Jesus-P8", "--methods", "sift", "--out", str(out)]) == 0
+    (r,) = json.loads((out / "localization.json").read_text())["results"]
+    assert r["registered"] == r["of"] == 6 and [q["query"] for q in r["queries"]] == ["0002.jpg", "0005.jpg"]
+    for q in r["queries"]:  # measured 0.64 and 0.66 degrees, 0.1-0.2 % of the extent
+        assert q["localized"] and q["rotation_deg"] < 2.0 and q["position_fraction"] < 0.02, q
+    assert "| Herz-Jesus-P8 | sift | 6 / 6 | 0002.jpg | yes |" in (out / "localization.md").read_text()
+
+
 @pytest.mark.slow
 def test_refine_sift_benchmark_reports_both_methods_on_every_set(tmp_path):
     """benchmarks/refine_sift.py on one pair of each set: both methods, their figures and the

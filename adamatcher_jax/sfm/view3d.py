@@ -104,7 +104,7 @@ _PAGE = r"""<!DOCTYPE html>
 <style>
 html,body{margin:0;height:100%;background:#14161a;color:#ddd;font:13px sans-serif;overflow:hidden}
 canvas{display:block;width:100%;height:100%}
-#info{position:absolute;left:10px;top:8px;pointer-events:none;text-shadow:0 0 3px #000}
+#info{position:absolute;left:10px;top:8px;pointer-events:none;text-shadow:0 0 3px black}
 .db{color:__DB__}.q{color:__QUERY__}
 </style></head>
 <body>
