@@ -99,6 +99,23 @@ def test_covisibility_picks_the_database_images(recon, located, tmp_path):
     assert report["queries"]["0001.jpg"]["localized"]
 
 
+@pytest.mark.slow
+def test_known_intrinsics_and_a_moved_image_folder(recon, located, tmp_path):
+    """--intrinsics fixes the query camera (the true K here); --images finds database images that moved."""
+    K = np.asarray(json.loads((STRECHA / "pairs.json").read_text())[0]["K0"])
+    (tmp_path / "K.txt").write_text("\n".join(" ".join(f"{x:.6f}" for x in row) for row in K))
+    moved = shutil.copytree(recon / "images", tmp_path / "moved")
+    s = LocalizeSettings(top=0, intrinsics=str(tmp_path / "K.txt"), images=str(moved))
+    report = localize(recon / "rec", recon / "queries" / "0001.jpg", tmp_path / "out", s, log=lambda m: None, progress=False)
+    e = report["queries"]["0001.jpg"]
+    assert e["localized"] and e["intrinsics"] == "intrinsics file" and abs(e["focal_length"] - K[0, 0]) < 2, e
+    assert report["images_dir"] == str(moved)
+    rec = pycolmap.Reconstruction(str(recon / "rec" / "sparse" / "0"))
+    gt = evaluate.poses_from_relative(STRECHA / "pairs.json", "fountain-P11")
+    err = evaluate.localization_errors(colmap.cameras(rec), {"0001.jpg": _pose(e)}, gt)["0001.jpg"]
+    assert err["rotation_deg"] < 5.0 and err["position_fraction"] < 0.1, err
+
+
 def test_matches_attach_to_the_nearest_3d_keypoint_within_the_radius():
     db = np.array([[10.0, 10.0], [20.0, 10.0], [50.0, 50.0]])
     kp = np.array([[11.0, 10.0], [15.1, 10.0], [14.9, 10.0], [50.0, 53.5], [200.0, 0.0]])
