@@ -242,22 +242,17 @@ def localize(recon_dir, queries, out_dir, settings: LocalizeSettings | None = No
     qkey = {p.name: str(p.resolve()) for p in paths}  # the matchers' names: absolute paths
 
     seconds = {"screening": 0.0, "matching": 0.0, "lifting": 0.0, "pose": 0.0}
-    from .. import io
     from .pipeline import Settings as ReconSettings
-    from .pipeline import SiftCollectionMatcher, _radii, _size
+    from .pipeline import SiftCollectionMatcher, _radii, _size, model_matcher, weights_path
 
     if sift:
         matcher = SiftCollectionMatcher(Path("/"))
         matcher_id = "opencv-sift"
     else:
-        from ..bundled import default_weights
-        from ..convert import load_official
-        from .matching import CollectionMatcher
-
-        w = s.weights or rs.get("weights") or str(default_weights())
-        if not Path(w).is_file():
+        w = weights_path(s.weights or rs.get("weights"))
+        if not w.is_file():
             raise LocalizationError(f"weights not found: {w} (pass --weights)")
-        matcher = CollectionMatcher(load_official(w), lambda k: io.prepare(io.read_image(k), resize, square=True))
+        matcher = model_matcher(str(w), resize)
         matcher_id = str(w)
 
     # ---- which database images each query is matched with

@@ -10,6 +10,13 @@ matched pair: the resume state), `database.db` (COLMAP), `sparse/0` (the largest
 `summary.json`, `reconstruction.png`, `reconstruction.html` (an interactive 3D view, `view3d.py`),
 `run.json` (the settings, to resume or refuse) and, with
 co-visibility screening, `screening.json` (the screened pairs, read back on resume).
+
+`reconstruct` reads as its stages, each a function of its inputs: `validate` and `list_images`,
+`_candidate_pairs` (pairs and the screen), `stage_screening`, `stage_matching` (-> `Matched`),
+`stage_keypoints` (-> `Keypoints`: merged keypoints and tracks), `stage_verification`
+(-> `Verified`: the COLMAP database, two-view geometry, the inlier-ratio floor), `stage_mapping`
+(-> `Mapped`), `stage_interchange` (hloc's files), `stage_pictures`, then the summary.
+`model_matcher` and `weights_path` are shared with `localize`.
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ import numpy as np
 
 from . import colmap
 from .pairs import make_pairs, write_pairs
-from .tracks import PairMatches, merge_keypoints, tracks
+from .tracks import MergedMatches, PairMatches, merge_keypoints, tracks
 
 IMAGE_EXTENSIONS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm", ".jp2"}
 OUR_FILES = (
@@ -200,14 +207,8 @@ class SiftCollectionMatcher:
                 on_result((a, b), r)
 
 
-def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwrite: bool = False, log=None, progress: bool = True) -> dict:
-    """Run every stage (module docstring); returns the summary (also `OUT/summary.json`). In a
-    `jax.distributed` run (initialised before the call) every process matches its share of the
-    pairs and process 0 does the rest; the others return None."""
-    s = settings or Settings()
-    log = log or (lambda m: print(m, file=sys.stderr))
-    t_all = time.perf_counter()
-    images_dir, out = Path(images_dir), Path(out_dir)
+def validate(s: Settings) -> None:
+    """Refuse bad settings in one line, before anything is read or written."""
     if s.camera not in ("single", "per-image"):
         raise ReconstructionError(f"--camera must be 'single' or 'per-image', got {s.camera!r}")
     if s.batch < 1 or s.resize < 32 or s.merge_radius <= 0:
@@ -220,70 +221,74 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
         raise ReconstructionError(f"--mapper must be one of {', '.join(colmap.MAPPERS)}, got {s.mapper!r}")
     if not 0.0 <= s.min_inlier_ratio <= 1.0:
         raise ReconstructionError(f"--min-inlier-ratio must be in [0, 1], got {s.min_inlier_ratio}")
-    names, skipped = list_images(images_dir, log)
-    screen, pairs = _candidate_pairs(names, s)
-    intr = None
-    if s.intrinsics:
-        try:
-            intr = colmap.read_intrinsics(s.intrinsics, names)
-        except (ValueError, FileNotFoundError) as e:
-            raise ReconstructionError(str(e)) from None
 
+
+def weights_path(weights: str | None) -> Path:
+    """The weights file (None: the bundled model)."""
+    from ..bundled import default_weights
+
+    return Path(weights) if weights else default_weights()
+
+
+def weights_id(s: Settings) -> str:
+    """What identifies the matcher in run.json: "opencv-sift", or the weights' name and hash."""
+    if s.sift:
+        return "opencv-sift"
+    w = weights_path(s.weights)
+    return f"{w.name} sha256 {_sha(w)}" if w.is_file() else str(w)
+
+
+def model_matcher(weights: str | None, resize: int, read=None):
+    """A `CollectionMatcher` of the weights (None: bundled) whose names are image paths (or what
+    `read(name)` turns into a path), prepared at `resize` as `reconstruct` prepares them."""
+    from .. import io
+    from ..convert import load_official
+    from .matching import CollectionMatcher
+
+    read = read or (lambda n: n)
+    return CollectionMatcher(load_official(weights_path(weights)), lambda n: io.prepare(io.read_image(read(n)), resize, square=True))
+
+
+@dataclass
+class Matched:
+    """What the matching stage did in this process."""
+
+    mine: int  # pairs of this process
+    backbone_runs: int
+    devices: int
+    seconds: float
+
+
+def stage_screening(out: Path, matcher, names, pairs, screen, log) -> tuple[list[tuple[str, str]], dict | None, float]:
+    """Co-visibility screening of the candidate pairs (every process screens all of them, ties
+    broken by the candidates' order, and keeps the same pairs); a resumed run reads the pairs it
+    screened before from OUT/screening.json. Returns (pairs to match, report or None, seconds)."""
+    if screen is None:
+        return pairs, None, 0.0
     import jax
 
-    from ..evaluation.runner import versions
-
-    pid, nproc = jax.process_index(), jax.process_count()
-    if s.sift:
-        weights_id = "opencv-sift"
-    else:
-        from ..bundled import default_weights
-
-        wpath = Path(s.weights) if s.weights else default_weights()
-        weights_id = f"{wpath.name} sha256 {_sha(wpath)}" if wpath.is_file() else str(wpath)
-    stamp = {"images": names, "settings": {k: v for k, v in asdict(s).items() if k != "extras"}, "weights": weights_id}
-    if pid == 0:
-        resumed = _prepare_out(out, stamp, overwrite, log)
-    if nproc > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices("adamatcher-jax reconstruct: out dir ready")
-    (out / "matches").mkdir(exist_ok=True)
-    seconds = {}
-    model_matcher = None
-    if not s.sift:
-        from .. import io
-        from ..convert import load_official
-        from .matching import CollectionMatcher
-
-        model_matcher = CollectionMatcher(load_official(wpath), lambda n: io.prepare(io.read_image(images_dir / n), s.resize, square=True))
-
-    # ---- screening: every process screens all candidates (cheap; ties broken by the candidates'
-    # order) and keeps the same pairs; a resumed run reads the pairs it screened before
-    screening = None
-    if screen is not None:
-        t = time.perf_counter()
-        done = out / "screening.json"
-        previous = json.loads(done.read_text()) if done.exists() else None  # only this run's own (run.json matched)
-        if nproc > 1:
-            from jax.experimental import multihost_utils
-
-            multihost_utils.sync_global_devices("adamatcher-jax reconstruct: screening read")
-        if previous is not None:
-            screening = previous
-            kept = {k for k, v in previous["pairs"].items() if v["kept"]}
-            pairs = [(a, b) for a, b in pairs if f"{a} {b}" in kept]
-            log(f"screening: {len(pairs)} of {previous['candidates']} pairs kept (read from {done})")
-        else:
-            pairs, screening = screen_pairs(model_matcher, names, pairs, screen, log)
-            if pid == 0:
-                done.write_text(json.dumps(screening, indent=1))
-        seconds["screening"] = time.perf_counter() - t
-    if pid == 0:
-        write_pairs(pairs, out / "pairs.txt")
-
-    # ---- matching: this process's share of the pairs not matched yet
     t = time.perf_counter()
+    done = out / "screening.json"
+    previous = json.loads(done.read_text()) if done.exists() else None  # only this run's own (run.json matched)
+    _sync("screening read")
+    if previous is not None:
+        kept = {k for k, v in previous["pairs"].items() if v["kept"]}
+        pairs = [(a, b) for a, b in pairs if f"{a} {b}" in kept]
+        log(f"screening: {len(pairs)} of {previous['candidates']} pairs kept (read from {done})")
+        return pairs, previous, time.perf_counter() - t
+    pairs, report = screen_pairs(matcher, names, pairs, screen, log)
+    if jax.process_index() == 0:
+        done.write_text(json.dumps(report, indent=1))
+    return pairs, report, time.perf_counter() - t
+
+
+def stage_matching(out: Path, images_dir: Path, names, pairs, s: Settings, matcher, progress: bool, log) -> Matched:
+    """This process's share of the pairs not matched yet, each written to OUT/matches/ as soon as
+    it exists (the resume state)."""
+    import jax
+
+    t = time.perf_counter()
+    pid, nproc = jax.process_index(), jax.process_count()
     mine = pairs[pid::nproc]
     todo = [(a, b) for a, b in mine if _load_pair(_pair_file(out, a, b), a, b) is None]
     log(
@@ -308,54 +313,76 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
             m.match(todo, on_result=on_result)
             backbone_runs = m.backbone_runs
         else:
-            cm = model_matcher
-            cm.match(todo, batch=s.batch, log=log, on_result=on_result)
-            backbone_runs = cm.stats.backbone_runs
-            devices = len(cm.devices)
+            matcher.match(todo, batch=s.batch, log=log, on_result=on_result)
+            backbone_runs = matcher.stats.backbone_runs
+            devices = len(matcher.devices)
         if bar:
             bar.close()
-    seconds["matching"] = time.perf_counter() - t
-    if nproc > 1:
-        from jax.experimental import multihost_utils
+    return Matched(len(mine), backbone_runs, devices, time.perf_counter() - t)
 
-        multihost_utils.sync_global_devices("adamatcher-jax reconstruct: matches written")
-        if pid != 0:
-            return None
 
-    # ---- keypoints per image
-    t = time.perf_counter()
+@dataclass
+class Keypoints:
+    """The matches of every pair merged into keypoints per image (the tracks' observations)."""
+
+    merged: MergedMatches
+    sizes: dict[str, tuple[int, int]]  # name -> (width, height)
+    track_lengths: list[int]
+
+
+def stage_keypoints(out: Path, images_dir: Path, names, pairs, s: Settings) -> Keypoints:
     pms = []
     for a, b in pairs:
         pm = _load_pair(_pair_file(out, a, b), a, b)
         if pm is None:
             raise ReconstructionError(f"matches of {a} {b} are missing from {out / 'matches'}: re-run to match them")
         pms.append(pm)
-    sizes = {n: _size(images_dir / n) for n in names}  # (width, height), read once
-    radius = _radii(sizes, s)
-    merged = merge_keypoints(pms, radius)
-    n_tracks = [len(tk) for tk in tracks(merged)]
-    seconds["keypoints"] = time.perf_counter() - t
+    sizes = {n: _size(images_dir / n) for n in names}  # read once
+    merged = merge_keypoints(pms, _radii(sizes, s))
+    return Keypoints(merged, sizes, [len(tk) for tk in tracks(merged)])
 
-    # ---- COLMAP
-    t = time.perf_counter()
+
+@dataclass
+class Verified:
+    db: Path
+    pairs: dict[str, dict]  # "a b" -> matches, inliers, verified, why (summary.json["verification"]["pairs"])
+    verified: int
+    dropped_below_ratio: list[str]
+
+
+def stage_verification(out: Path, images_dir: Path, names, kp: Keypoints, s: Settings, intrinsics, log) -> Verified:
+    """The COLMAP database (images, cameras, keypoints, raw matches), COLMAP's two-view geometric
+    verification (seeded), then the inlier-ratio floor."""
     colmap.log_to(out)
     db = out / "database.db"
-    colmap.write_database(db, images_dir, names, merged.keypoints, merged.matches, camera=s.camera, intrinsics=intr, sizes=sizes, log=log)
+    colmap.write_database(
+        db, images_dir, names, kp.merged.keypoints, kp.merged.matches, camera=s.camera, intrinsics=intrinsics, sizes=kp.sizes, log=log
+    )
     colmap.verify(db, out / "pairs.txt", seed=s.seed, min_inlier_ratio=s.min_inlier_ratio)
     verification = colmap.screen_verified(db, min_inlier_ratio=s.min_inlier_ratio)
-    verified = sum(v["verified"] for v in verification.values())
     dropped = [k for k, v in verification.items() if v["why"].startswith("inlier ratio") and not v["verified"]]
     if dropped:
         log(f"verification: {len(dropped)} pair(s) below the inlier-ratio floor {s.min_inlier_ratio} dropped (summary.json lists them)")
-    seconds["verification"] = time.perf_counter() - t
-    t = time.perf_counter()
+    return Verified(db, verification, sum(v["verified"] for v in verification.values()), dropped)
+
+
+@dataclass
+class Mapped:
+    rec: object  # pycolmap.Reconstruction of the largest model, or None
+    models: int
+    support: dict[str, dict]
+    suspicious: list[str]
+
+
+def stage_mapping(out: Path, images_dir: Path, v: Verified, s: Settings, intrinsics, log) -> Mapped:
+    """COLMAP's mapper (incremental or global) into OUT/sparse, the PLY, and the cameras that
+    disagree with their verified pairs (reported as a warning)."""
     if (out / "sparse").exists():
         shutil.rmtree(out / "sparse")
-    rec, n_models = colmap.map_images(db, images_dir, out / "sparse", refine_intrinsics=intr is None, seed=s.seed, mapper=s.mapper)
+    rec, n_models = colmap.map_images(v.db, images_dir, out / "sparse", refine_intrinsics=intrinsics is None, seed=s.seed, mapper=s.mapper)
     if rec is not None and s.ply:
         rec.export_PLY(str(out / "points.ply"))
-    seconds["mapping"] = time.perf_counter() - t
-    support = colmap.pair_support(rec, db)
+    support = colmap.pair_support(rec, v.db)
     suspicious = colmap.suspicious_cameras(support)
     if suspicious:
         log(
@@ -364,66 +391,137 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
             + (" ..." if len(suspicious) > 8 else "")
             + "; the poses may be wrong (e.g. a repeated or symmetric structure); summary.json lists them"
         )
+    return Mapped(rec, n_models, support, suspicious)
 
-    # ---- hloc files
-    t = time.perf_counter()
-    hloc_files = None
+
+def stage_interchange(out: Path, kp: Keypoints, log) -> list[str] | None:
+    """hloc's features.h5 / matches.h5 (h5py, part of the [sfm] extra)."""
     try:
         from . import hloc
 
-        hloc.write(out, merged.keypoints, merged.keypoint_scores, sizes, merged.matches, merged.scores)
-        hloc_files = ["features.h5", "matches.h5"]
+        hloc.write(out, kp.merged.keypoints, kp.merged.keypoint_scores, kp.sizes, kp.merged.matches, kp.merged.scores)
+        return ["features.h5", "matches.h5"]
     except ImportError as e:
         log(f"warning: {e}; features.h5 / matches.h5 not written")
-    seconds["hloc_files"] = time.perf_counter() - t
+        return None
 
-    # ---- report
-    stats = colmap.reconstruction_stats(rec)
-    cams = colmap.cameras(rec) if rec is not None else {}
+
+def stage_pictures(out: Path, images_dir: Path, mapped: Mapped, stats: dict, n_images: int) -> None:
+    """OUT/reconstruction.png (top view) and OUT/reconstruction.html (the 3D view)."""
     from ..viz import save_rgb
     from .report import top_view
+    from .view3d import write_html
 
-    title = f"{images_dir.name}: {stats['registered']} / {len(names)} images registered, {stats['points3D']} points"
-    save_rgb(out / "reconstruction.png", top_view(cams, colmap.points(rec), title=title))
-    if rec is not None:
-        from .view3d import write_html
+    cams = colmap.cameras(mapped.rec) if mapped.rec is not None else {}
+    title = f"{images_dir.name}: {stats['registered']} / {n_images} images registered, {stats['points3D']} points"
+    save_rgb(out / "reconstruction.png", top_view(cams, colmap.points(mapped.rec), title=title))
+    if mapped.rec is not None:
+        write_html(out / "reconstruction.html", mapped.rec, images_dir, title=title)
 
-        write_html(out / "reconstruction.html", rec, images_dir, title=title)
+
+def _sync(what: str) -> None:
+    import jax
+
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(f"adamatcher-jax reconstruct: {what}")
+
+
+def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwrite: bool = False, log=None, progress: bool = True) -> dict:
+    """Run every stage (module docstring); returns the summary (also `OUT/summary.json`). In a
+    `jax.distributed` run (initialised before the call) every process matches its share of the
+    pairs and process 0 does the rest; the others return None."""
+    s = settings or Settings()
+    log = log or (lambda m: print(m, file=sys.stderr))
+    t_all = time.perf_counter()
+    images_dir, out = Path(images_dir), Path(out_dir)
+    validate(s)
+    names, skipped = list_images(images_dir, log)
+    screen, pairs = _candidate_pairs(names, s)
+    intr = None
+    if s.intrinsics:
+        try:
+            intr = colmap.read_intrinsics(s.intrinsics, names)
+        except (ValueError, FileNotFoundError) as e:
+            raise ReconstructionError(str(e)) from None
+
+    import jax
+
+    from ..evaluation.runner import versions
+
+    pid, nproc = jax.process_index(), jax.process_count()
+    stamp = {"images": names, "settings": {k: v for k, v in asdict(s).items() if k != "extras"}, "weights": weights_id(s)}
+    if pid == 0:
+        resumed = _prepare_out(out, stamp, overwrite, log)
+    _sync("out dir ready")
+    (out / "matches").mkdir(exist_ok=True)
+    seconds = {}
+    matcher = None if s.sift else model_matcher(s.weights, s.resize, lambda n: images_dir / n)
+    pairs, screening, t = stage_screening(out, matcher, names, pairs, screen, log)
+    if screen is not None:
+        seconds["screening"] = t
+    if pid == 0:
+        write_pairs(pairs, out / "pairs.txt")
+    matched = stage_matching(out, images_dir, names, pairs, s, matcher, progress, log)
+    seconds["matching"] = matched.seconds
+    _sync("matches written")
+    if pid != 0:
+        return None
+
+    t = time.perf_counter()
+    kp = stage_keypoints(out, images_dir, names, pairs, s)
+    seconds["keypoints"] = time.perf_counter() - t
+    t = time.perf_counter()
+    ver = stage_verification(out, images_dir, names, kp, s, intr, log)
+    seconds["verification"] = time.perf_counter() - t
+    t = time.perf_counter()
+    mapped = stage_mapping(out, images_dir, ver, s, intr, log)
+    seconds["mapping"] = time.perf_counter() - t
+    t = time.perf_counter()
+    hloc_files = stage_interchange(out, kp, log)
+    seconds["hloc_files"] = time.perf_counter() - t
+    stats = colmap.reconstruction_stats(mapped.rec)
+    stage_pictures(out, images_dir, mapped, stats, len(names))
     seconds["total"] = time.perf_counter() - t_all
+    merged = kp.merged
     summary = {
         "images_dir": str(images_dir.resolve()),
         "images_in": len(names),
         "images_skipped": skipped,
         "pairs": len(pairs),
-        "pairs_verified": verified,
+        "pairs_verified": ver.verified,
         "screening": screening,
-        "verification": {"min_inlier_ratio": s.min_inlier_ratio, "dropped_below_ratio": len(dropped), "pairs": verification},
+        "verification": {"min_inlier_ratio": s.min_inlier_ratio, "dropped_below_ratio": len(ver.dropped_below_ratio), "pairs": ver.pairs},
         "registered": stats["registered"],
-        "unregistered": sorted(set(names) - set(cams)),
-        "models": n_models,
-        "status": "warning: cameras that disagree with their verified pairs" if suspicious else "ok",
-        "suspicious_cameras": {n: support[n] for n in suspicious},
+        "unregistered": sorted(set(names) - set(colmap.cameras(mapped.rec) if mapped.rec is not None else {})),
+        "models": mapped.models,
+        "status": "warning: cameras that disagree with their verified pairs" if mapped.suspicious else "ok",
+        "suspicious_cameras": {n: mapped.support[n] for n in mapped.suspicious},
         "points3D": stats["points3D"],
         "mean_track_length": stats["mean_track_length"],
         "mean_reprojection_error_px": stats["mean_reprojection_error"],
         "keypoints_per_image": float(np.mean([len(merged.keypoints.get(n, ())) for n in names])),
         "matches_per_pair": float(np.mean([len(m) for m in merged.matches.values()])) if merged.matches else 0.0,
-        "tracks_before_verification": {"count": len(n_tracks), "mean_length": float(np.mean(n_tracks)) if n_tracks else 0.0},
-        "backbone_runs": backbone_runs,
+        "tracks_before_verification": {
+            "count": len(kp.track_lengths),
+            "mean_length": float(np.mean(kp.track_lengths)) if kp.track_lengths else 0.0,
+        },
+        "backbone_runs": matched.backbone_runs,
         "resumed": bool(resumed),
         "processes": nproc,
-        "local_devices": devices,
+        "local_devices": matched.devices,
         "seconds": {k: round(v, 2) for k, v in seconds.items()},
-        "seconds_per_pair_matching": round(seconds["matching"] / max(len(mine), 1), 3),
+        "seconds_per_pair_matching": round(seconds["matching"] / max(matched.mine, 1), 3),
         "settings": stamp["settings"],
-        "weights": weights_id,
+        "weights": stamp["weights"],
         "hloc_files": hloc_files,
         "versions": {**versions(), "pycolmap": colmap.require_pycolmap().__version__},
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     if stats["registered"] == 0:
         raise ReconstructionError(
-            f"the mapper registered no image ({verified} of {len(pairs)} pairs passed verification); "
+            f"the mapper registered no image ({ver.verified} of {len(pairs)} pairs passed verification); "
             f"the database and matches are kept in {out}"
         )
     return summary
