@@ -555,7 +555,9 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--sift", action="store_true", help="OpenCV SIFT matches instead of the model")
     lo.add_argument("--images", help="the reconstruction's image folder, if it moved")
     lo.add_argument("--pairs", help="lines 'query database_image' instead of the co-visibility choice")
-    lo.add_argument("--radius", type=float, default=None, help="2D-3D attachment radius, model-input px (default: the merge radius)")
+    lo.add_argument(
+        "--radius", type=float, default=None, help="2D-3D attachment radius (default: the merge radius; model-input px, SIFT: original px)"
+    )
     lo.add_argument("--min-inliers", type=int, default=30, help="fewer pose inliers: reported as not localised (default 30)")
     lo.add_argument("--no-progress", action="store_true", help="no progress bar")
     lo.set_defaults(func=cmd_localize)

@@ -283,7 +283,7 @@ def test_localization_benchmark_localises_held_out_photos_with_sift(tmp_path):
     assert mod.main(["--scenes", "Herz-Jesus-P8", "--methods", "sift", "--out", str(out)]) == 0
     (r,) = json.loads((out / "localization.json").read_text())["results"]
     assert r["registered"] == r["of"] == 6 and [q["query"] for q in r["queries"]] == ["0002.jpg", "0005.jpg"]
-    for q in r["queries"]:  # measured 0.64 and 0.66 degrees, 0.1-0.2 % of the extent
+    for q in r["queries"]:  # measured 0.64-0.69 degrees, 0.1-0.2 % of the extent
         assert q["localized"] and q["rotation_deg"] < 2.0 and q["position_fraction"] < 0.02, q
     assert "| Herz-Jesus-P8 | sift | 6 / 6 | 0002.jpg | yes |" in (out / "localization.md").read_text()
 

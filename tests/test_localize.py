@@ -93,10 +93,12 @@ def test_covisibility_picks_the_database_images(recon, located, tmp_path):
     report = localize(
         recon / "rec", recon / "queries" / "0001.jpg", tmp_path / "out", LocalizeSettings(top=2), log=lambda m: None, progress=False
     )
-    used = report["queries"]["0001.jpg"]["database_images"]
-    assert len(used) == 2 and report["database_images_from"] == "co-visibility, top 2"
-    assert all(u["covisibility"] is not None for u in used) and used[0]["covisibility"] >= used[1]["covisibility"]
-    assert report["queries"]["0001.jpg"]["localized"]
+    e = report["queries"]["0001.jpg"]
+    used, scores = e["database_images"], e["covisibility"]
+    assert len(used) == 2 and report["database_images_from"] == "co-visibility, top 2" and sorted(scores) == DATABASE
+    best = sorted(DATABASE, key=lambda d: (-scores[d], d))[:2]  # every registered image scored; the two best matched
+    assert [u["image"] for u in used] == best and [u["covisibility"] for u in used] == [scores[d] for d in best]
+    assert e["localized"]
 
 
 @pytest.mark.slow
@@ -114,6 +116,77 @@ def test_known_intrinsics_and_a_moved_image_folder(recon, located, tmp_path):
     gt = evaluate.poses_from_relative(STRECHA / "pairs.json", "fountain-P11")
     err = evaluate.localization_errors(colmap.cameras(rec), {"0001.jpg": _pose(e)}, gt)["0001.jpg"]
     assert err["rotation_deg"] < 5.0 and err["position_fraction"] < 0.1, err
+
+
+@pytest.mark.slow
+def test_a_sift_reconstruction_localises_with_sift_by_default(recon, located, tmp_path):
+    """A reconstruction matched with SIFT: `localize` matches with SIFT, and with no model to rank
+    by co-visibility, every registered image (a note instead of an error about a flag not given)."""
+    reconstruct(recon / "images", tmp_path / "rec", Settings(sift=True, merge_radius=1.0), log=lambda m: None, progress=False)
+    lines = []
+    report = localize(
+        tmp_path / "rec", recon / "queries" / "0001.jpg", tmp_path / "out", LocalizeSettings(top=2), log=lines.append, progress=False
+    )
+    assert report["matcher"] == "opencv-sift" and report["database_images_from"] == "every registered image"
+    assert any("matched with SIFT" in ln for ln in lines) and report["queries"]["0001.jpg"]["localized"]
+    with pytest.raises(LocalizationError, match="with --sift give --top 0 or --pairs"):  # asked for explicitly: refused
+        localize(
+            tmp_path / "rec", recon / "queries", tmp_path / "o2", LocalizeSettings(top=2, sift=True), log=lambda m: None, progress=False
+        )
+
+
+def test_a_query_colmap_cannot_read_gets_the_default_prior(tmp_path):
+    import cv2
+
+    from adamatcher_jax.sfm.localize import _camera
+
+    p = tmp_path / "q.webp"
+    assert cv2.imwrite(str(p), np.full((60, 80, 3), 128, np.uint8))
+    cam, how, estimate = _camera(p, None)
+    assert estimate and "default prior" in how and (cam.width, cam.height) == (80, 60)
+    np.testing.assert_allclose(cam.params[:3], [96.0, 40.0, 30.0])
+
+
+def test_localization_errors_undo_the_model_similarity():
+    """A model that is the ground truth under a similarity (scale 3, a rotation, a shift): zero
+    error for a query with the true pose carried into the model's frame; a rotated or shifted
+    query gives its rotation and position error in ground-truth units."""
+    rng = np.random.default_rng(0)
+
+    def rot(v):
+        return cv2_rodrigues(np.asarray(v, float))
+
+    gt = {f"c{i}": np.eye(4) for i in range(5)}
+    for g in gt.values():
+        g[:3, :3], g[:3, 3] = rot(rng.normal(size=3) * 0.3), rng.normal(size=3)
+    s, Rs, ts = 3.0, rot([0.2, -0.5, 0.9]), np.array([1.0, -2.0, 0.5])  # x_model = s Rs x_gt + ts
+
+    def to_model(g):
+        R, t = g[:3, :3], g[:3, 3]
+        return R @ Rs.T, s * t - R @ Rs.T @ ts  # x_cam * s = R (x_gt) s + ... (scale applies to the translation)
+
+    cams = {}
+    for n, g in gt.items():
+        R, t = to_model(g)
+        cams[n] = {"R": R, "t": t, "centre": -R.T @ t}
+    q = gt.pop("c4")
+    R, t = to_model(q)
+    gt["c4"] = q
+    err = evaluate.localization_errors({n: c for n, c in cams.items() if n != "c4"}, {"c4": {"R": R, "t": t}}, gt)["c4"]
+    assert err["rotation_deg"] < 1e-4 and err["position"] < 1e-9
+    d = rot([0.0, 0.0, np.radians(2.0)])  # the query turned by 2 degrees about its own axis, centre kept
+    c = -R.T @ t
+    err = evaluate.localization_errors(cams, {"c4": {"R": d @ R, "t": -(d @ R) @ c}}, gt)["c4"]
+    assert abs(err["rotation_deg"] - 2.0) < 1e-4 and err["position"] < 1e-9
+    moved = c + s * Rs @ np.array([0.5, 0.0, 0.0])  # 0.5 ground-truth units away
+    err = evaluate.localization_errors(cams, {"c4": {"R": R, "t": -R @ moved}}, gt)["c4"]
+    assert abs(err["position"] - 0.5) < 1e-9 and err["rotation_deg"] < 1e-4
+
+
+def cv2_rodrigues(v):
+    import cv2
+
+    return cv2.Rodrigues(v.reshape(3, 1))[0]
 
 
 def test_matches_attach_to_the_nearest_3d_keypoint_within_the_radius():
@@ -146,6 +219,11 @@ def test_bad_input_is_one_line(recon, located, tmp_path, capsys):
         "0009.jpg is not a registered image", recon / "rec", q, tmp_path / "o", settings=LocalizeSettings(pairs=str(tmp_path / "pairs.txt"))
     )
     refused("OUT must not be the reconstruction folder", recon / "rec", q, recon / "rec")
+    (tmp_path / "K.txt").write_text("0001.jpg 900 900 512 341\n")  # no line for the other queries
+    refused("K.txt", recon / "rec", q, tmp_path / "o", settings=LocalizeSettings(top=0, intrinsics=str(tmp_path / "K.txt")))
+    broken = shutil.copytree(recon / "rec", tmp_path / "broken_rec", ignore=shutil.ignore_patterns("matches", "*.db", "*.h5"))
+    (broken / "sparse" / "0" / "images.bin").write_bytes(b"not a model")
+    refused("cannot be read as a COLMAP model", broken, q, tmp_path / "o")
     from adamatcher_jax import cli
 
     capsys.readouterr()

@@ -23,8 +23,8 @@ For each query photo:
 
 Written to OUT: `poses.txt` (hloc's results format: `name qw qx qy qz tx ty tz`, world to camera,
 COLMAP's convention; localised queries only), `localization.json` (per query: database images used
-with their co-visibility, matches, 2D-3D correspondences, inliers, intrinsics, timings; the
-settings) and `reconstruction.html` (the model with the localised queries in a second colour).
+with their co-visibility, matches, 2D-3D correspondences, inliers, intrinsics; timings per stage;
+the settings) and `reconstruction.html` (the model with the localised queries in a second colour).
 """
 
 from __future__ import annotations
@@ -98,7 +98,10 @@ def read_model(recon_dir, images: str | None = None) -> Model:
         raise LocalizationError(f"{folder} does not record its image folder: pass --images DIR")
     if not img_dir.is_dir():
         raise LocalizationError(f"the reconstruction's image folder {img_dir} is missing: pass --images DIR where its images are now")
-    rec = pycolmap.Reconstruction(str(sparse))
+    try:
+        rec = pycolmap.Reconstruction(str(sparse))
+    except Exception as e:  # noqa: BLE001 -- pycolmap raises several kinds for a damaged model
+        raise LocalizationError(f"{sparse} cannot be read as a COLMAP model ({str(e).splitlines()[0][:200]})") from None
     pts = {}
     for im in rec.images.values():
         if not im.has_pose:
@@ -191,7 +194,14 @@ def _camera(path: Path, intrinsics: dict | None):
         fx, fy, cx, cy = intrinsics[path.name]
         cam = pycolmap.Camera(model="PINHOLE", width=w, height=h, params=[fx, fy, cx + 0.5, cy + 0.5])
         return cam, "intrinsics file", False
-    cam = pycolmap.infer_camera_from_image(str(path))
+    try:
+        cam = pycolmap.infer_camera_from_image(str(path))
+    except (ValueError, RuntimeError):  # a format COLMAP's reader lacks (OpenCV read it): no EXIF
+        from .pipeline import _size
+
+        w, h = _size(path)
+        f = 1.2 * max(w, h)
+        cam = pycolmap.Camera(model="SIMPLE_RADIAL", width=w, height=h, params=[f, w / 2, h / 2, 0.0])
     if cam.has_prior_focal_length:
         return cam, "EXIF focal length", False
     return cam, "default prior 1.2 * max(width, height), focal estimated", True
@@ -208,7 +218,7 @@ def localize(recon_dir, queries, out_dir, settings: LocalizeSettings | None = No
     except ImportError as e:
         raise LocalizationError(str(e)) from None
     if s.top < 0 or s.min_inliers < 4 or s.max_error <= 0 or (s.radius is not None and s.radius <= 0):
-        raise LocalizationError("--top must be >= 0, --min-inliers >= 4, --max-error > 0 and --radius > 0")
+        raise LocalizationError("--top must be >= 0, --min-inliers >= 4, --radius > 0 and max_error > 0")
     model = read_model(recon_dir, s.images)
     paths, skipped = _queries(queries)
     for sk in skipped:
@@ -261,6 +271,10 @@ def localize(recon_dir, queries, out_dir, settings: LocalizeSettings | None = No
     if s.pairs:
         chosen = _read_pairs(s.pairs, qnames, db_names)
     elif s.top == 0 or s.top >= len(db_names):
+        chosen = {q: list(db_names) for q in qnames}
+    elif sift and s.sift is None:  # a SIFT reconstruction, no matcher asked for: no co-visibility to rank by
+        log(f"the reconstruction was matched with SIFT: every registered image is matched (--top {s.top} needs the model)")
+        chosen_from = "every registered image"
         chosen = {q: list(db_names) for q in qnames}
     elif sift:
         raise LocalizationError(f"--top {s.top} chooses database images by the model's co-visibility: with --sift give --top 0 or --pairs")
@@ -323,6 +337,8 @@ def localize(recon_dir, queries, out_dir, settings: LocalizeSettings | None = No
         t = time.perf_counter()
         cam, how, estimate_focal = _camera(p, intr)
         entry = {"database_images": per_db, "correspondences": int(len(q_xy)), "intrinsics": how, "localized": False}
+        if scores:
+            entry["covisibility"] = {d: scores[(q, d)] for d in db_names}  # every registered image's score
         ret = None
         if len(q_xy) >= max(s.min_inliers, 4):
             est = pycolmap.AbsolutePoseEstimationOptions()

@@ -89,10 +89,10 @@ def write_html(path, rec, images_dir: Path | None = None, queries: dict | None =
     """Write the page (module docstring) to `path`; returns it."""
     data = scene_data(rec, images_dir, queries, title=title)
     page = (
-        _PAGE.replace("__TITLE__", html.escape(title or "reconstruction"))
-        .replace("__DATA__", json.dumps(data, separators=(",", ":")).replace("</", "<\\/"))
-        .replace("__DB__", DB_COLOUR)
+        _PAGE.replace("__DB__", DB_COLOUR)
         .replace("__QUERY__", QUERY_COLOUR)
+        .replace("__TITLE__", html.escape(title or "reconstruction"))
+        .replace("__DATA__", json.dumps(data, separators=(",", ":")).replace("</", "<\\/"))  # last: names stay as they are
     )
     path = Path(path)
     path.write_text(page, encoding="utf-8")
@@ -109,9 +109,11 @@ canvas{display:block;width:100%;height:100%}
 </style></head>
 <body>
 <canvas id="c"></canvas>
-<div id="info"></div>
+<div id="info"><div id="title"></div><div id="counts"></div></div>
 <script>
 window.onerror = function (msg, src, line) { document.body.dataset.error = msg + " (line " + line + ")"; };
+</script>
+<script>
 const D = __DATA__;
 (function () {
   const cv = document.getElementById("c"), g = cv.getContext("2d");
@@ -173,7 +175,8 @@ const D = __DATA__;
       g.fillText(c.name, pts[0][0] + 4, pts[0][1] - 4);
     }
     const nq = C.filter(c => c.kind === "query").length;
-    document.getElementById("info").innerHTML = (D.title ? D.title + "<br>" : "") + P.length + " points, <span class=db>" +
+    document.getElementById("title").textContent = D.title;
+    document.getElementById("counts").innerHTML = P.length + " points, <span class=db>" +
       (C.length - nq) + " cameras</span>" + (nq ? ", <span class=q>" + nq + " localised</span>" : "") +
       "<br><small>drag: orbit, shift/right-drag: pan, wheel: zoom, double-click: reset</small>";
     document.body.dataset.rendered = drawn; document.body.dataset.cameras = C.length;
