@@ -248,8 +248,9 @@ def localize(recon_dir, queries, out_dir, settings: LocalizeSettings | None = No
         else f"co-visibility, top {s.top}"
     )
     out.mkdir(parents=True, exist_ok=True)
-    key = {p.name: str(p.resolve()) for p in paths} | {n: str((model.images_dir / n).resolve()) for n in db_names}
-    qkey = {p.name: str(p.resolve()) for p in paths}  # the matchers' names: absolute paths
+    # the matchers' names: absolute paths (a query may share its file name with a database image)
+    key = {n: str((model.images_dir / n).resolve()) for n in db_names}
+    qkey = {p.name: str(p.resolve()) for p in paths}
 
     seconds = {"screening": 0.0, "matching": 0.0, "lifting": 0.0, "pose": 0.0}
     from .pipeline import Settings as ReconSettings
@@ -305,7 +306,7 @@ def localize(recon_dir, queries, out_dir, settings: LocalizeSettings | None = No
             if bar:
                 bar.update(len(results), f"{len(r)} matches")
 
-        matcher.match(todo, log=log, on_result=on_result) if sift else matcher.match(todo, batch=1, log=log, on_result=on_result)
+        matcher.match(todo, batch=1, log=log, on_result=on_result)
         if bar:
             bar.close()
     seconds["matching"] = time.perf_counter() - t
@@ -340,7 +341,7 @@ def localize(recon_dir, queries, out_dir, settings: LocalizeSettings | None = No
         if scores:
             entry["covisibility"] = {d: scores[(q, d)] for d in db_names}  # every registered image's score
         ret = None
-        if len(q_xy) >= max(s.min_inliers, 4):
+        if len(q_xy) >= s.min_inliers:  # (>= 4: checked above)
             est = pycolmap.AbsolutePoseEstimationOptions()
             est.estimate_focal_length = estimate_focal
             est.ransac.max_error = s.max_error
