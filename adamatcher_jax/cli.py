@@ -624,6 +624,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    if argv is None:  # the command itself (not a call from Python): restart with huge pages where they help
+        from .runtime import restart_with_huge_pages
+
+        restart_with_huge_pages(["-m", "adamatcher_jax.cli", *sys.argv[1:]])
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

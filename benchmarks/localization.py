@@ -28,6 +28,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from adamatcher_jax.runtime import huge_pages  # noqa: E402
 from adamatcher_jax.sfm import colmap, evaluate  # noqa: E402
 from adamatcher_jax.sfm.localize import LocalizeSettings, localize  # noqa: E402
 from adamatcher_jax.sfm.pipeline import Settings, reconstruct  # noqa: E402
@@ -138,10 +139,14 @@ def main(argv=None) -> int:
                 print(json.dumps({k: v for k, v in r.items() if k != "localize_stages"}), flush=True)
     text = table(results)
     print(text)
-    (out / "localization.json").write_text(json.dumps({"settings": vars(args), "results": results}, indent=1))
+    (out / "localization.json").write_text(json.dumps({"settings": vars(args), "huge_pages": huge_pages(), "results": results}, indent=1))
     (out / "localization.md").write_text(text + "\n")
     return 0
 
 
 if __name__ == "__main__":
+    # as `adamatcher-jax localize` does (both matchers run in this process with the same setting)
+    from adamatcher_jax.runtime import restart_with_huge_pages
+
+    restart_with_huge_pages(sys.argv)
     raise SystemExit(main())

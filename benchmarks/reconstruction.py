@@ -200,6 +200,7 @@ def main(argv=None):
     meta = {
         "weights": a.weights or "bundled",
         "resize": a.resize,
+        "huge_pages": __import__("adamatcher_jax.runtime", fromlist=["huge_pages"]).huge_pages(),
         "versions": __import__("adamatcher_jax.evaluation.runner", fromlist=["versions"]).versions(),
     }
     (out / "reconstruction.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
@@ -208,4 +209,8 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    # as `adamatcher-jax` does (COLMAP's pipeline runs in the same process with the same setting)
+    from adamatcher_jax.runtime import restart_with_huge_pages
+
+    restart_with_huge_pages(sys.argv)
     main()
