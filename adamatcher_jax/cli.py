@@ -187,6 +187,7 @@ def cmd_reconstruct(args) -> int:
     settings = Settings(
         weights=args.weights,
         resize=args.resize,
+        square=args.square,
         pairs=args.pairs,
         camera=args.camera,
         intrinsics=args.intrinsics,
@@ -504,6 +505,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("out_dir", help="output folder (refused if it holds other results, unless --overwrite; an interrupted run resumes)")
     r.add_argument("--weights", help=WEIGHTS_HELP)
     r.add_argument("--resize", type=_positive("--resize"), default=640, help="longest side of the model input (default 640)")
+    r.add_argument(
+        "--square",
+        action="store_true",
+        help="pad every image to a square (one compiled program for every orientation; slower: more cells per image)",
+    )
     r.add_argument(
         "--pairs",
         default="exhaustive",

@@ -316,3 +316,19 @@ def test_repeated_pairs_flags_accumulate():
     """`eval --pairs a b --pairs c` reads all three files (argparse's default keeps only the last)."""
     args = cli.build_parser().parse_args(["eval", "pose", "--data", "d", "--pairs", "a", "b", "--pairs", "c"])
     assert args.pairs == ["a", "b", "c"]
+
+
+@pytest.mark.parametrize("flags,square", [([], False), (["--square"], True)])
+def test_reconstruct_passes_the_padding_choice(monkeypatch, flags, square):
+    """`reconstruct --square` reaches the pipeline's Settings (default: pad to multiples of 32 only)."""
+    import adamatcher_jax.sfm as sfm
+
+    seen = {}
+
+    def fake(images, out, settings, **kw):
+        seen["settings"] = settings
+        return {"registered": 0, "images_in": 0, "status": "ok"}
+
+    monkeypatch.setattr(sfm, "reconstruct", fake)
+    cli.main(["reconstruct", "imgs", "out", *flags, "--no-progress"])
+    assert seen["settings"].square is square

@@ -31,7 +31,10 @@ def recon(tmp_path_factory):
     (tmp / "images").mkdir()
     for n in DATABASE:
         shutil.copy(FOUNTAIN / n, tmp / "images" / n)
-    summary = reconstruct(tmp / "images", tmp / "rec", Settings(resize=SIZE), log=lambda m: None, progress=False)
+    # square padding: at this small size it localises better than the default (measured
+    # 2026-12-24: 1.9 / 2.7 degrees against 8.3 / 9.5 for 256x160 inputs; at 640 px the default
+    # is the better one, docs/RECONSTRUCTION.md), and localize must follow the reconstruction's choice
+    summary = reconstruct(tmp / "images", tmp / "rec", Settings(resize=SIZE, square=True), log=lambda m: None, progress=False)
     assert summary["registered"] == 4
     return tmp
 
@@ -67,6 +70,7 @@ def test_held_out_photos_are_localised_near_their_true_poses(recon, located):
         assert err[n]["rotation_deg"] < 5.0 and err[n]["position_fraction"] < 0.1, (n, err[n])
         assert [d["image"] for d in e["database_images"]] == DATABASE  # top=0: every registered image
         assert "estimated" in e["intrinsics"] and 700 < e["focal_length"] < 1200  # no EXIF: P4Pf (true focal 920)
+    assert report["settings"]["square"] is True  # the reconstruction's padding
     # poses.txt: hloc's format, the localised queries only, the quaternion of the rotation
     rows = {ln.split()[0]: np.array(ln.split()[1:], float) for ln in (recon / "out" / "poses.txt").read_text().splitlines()}
     assert set(rows) == set(HELD_OUT)

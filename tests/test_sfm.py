@@ -192,6 +192,8 @@ def test_small_reconstruction_registers_every_image_with_small_rotation_errors(s
     assert summary["images_in"] == 4 and summary["registered"] == 4 and summary["points3D"] > 100
     assert summary["mean_track_length"] > 2.0 and summary["mean_reprojection_error_px"] < 2.0
     assert summary["backbone_runs"] == 4 and summary["pairs"] == 6  # features once per image
+    # 3072x2048 photos at 256 px: padded only to multiples of 32 by default, not to a square
+    assert summary["model_input_sizes"] == {"160x256": 4} and summary["settings"]["square"] is False
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     gt = evaluate.poses_from_relative(STRECHA / "pairs.json", "fountain-P11")
     err = evaluate.pose_errors(colmap.cameras(rec), {n: gt[n] for n in ["0002.jpg", "0003.jpg", "0004.jpg", "0005.jpg"]})

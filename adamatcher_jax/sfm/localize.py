@@ -237,6 +237,7 @@ def localize(recon_dir, queries, out_dir, settings: LocalizeSettings | None = No
     rs = model.settings
     sift = bool(rs.get("sift")) if s.sift is None else s.sift
     resize = s.resize or rs.get("resize", 640)
+    square = bool(rs.get("square", True))  # prepared as the reconstruction's images (runs before the setting: square)
     radius_px = s.radius if s.radius is not None else rs.get("merge_radius", 2.0)
     db_names = sorted(model.points)
     qnames = [p.name for p in paths]
@@ -263,7 +264,7 @@ def localize(recon_dir, queries, out_dir, settings: LocalizeSettings | None = No
         w = weights_path(s.weights or rs.get("weights"))
         if not w.is_file():
             raise LocalizationError(f"weights not found: {w} (pass --weights)")
-        matcher = model_matcher(str(w), resize)
+        matcher = model_matcher(str(w), resize, square=square)
         matcher_id = str(w)
 
     # ---- which database images each query is matched with
@@ -405,7 +406,7 @@ def localize(recon_dir, queries, out_dir, settings: LocalizeSettings | None = No
         "database_images_from": chosen_from,
         "queries": report_q,
         "matcher": matcher_id,
-        "settings": {**asdict(s), "resize": resize, "sift": sift, "radius": radius_px},
+        "settings": {**asdict(s), "resize": resize, "square": square, "sift": sift, "radius": radius_px},
         "seconds": {k: round(v, 3) for k, v in seconds.items()},
         "seconds_per_query": round(seconds["total"] / len(qnames), 3),
     }

@@ -100,6 +100,10 @@ class CollectionMatcher:
             self._cache_bytes -= sum(x.size * x.dtype.itemsize for x in old)
         return f
 
+    def input_sizes(self) -> dict[str, int]:
+        """How many of the images prepared so far have each model input size ("HxW")."""
+        return dict(collections.Counter(f"{p.image.shape[0]}x{p.image.shape[1]}" for p in self._prepared.values()))
+
     # ------------------------------------------------------------ pairs
     def _chunks(self, pairs: list[tuple[str, str]], batch: int) -> list[list[tuple[str, str]]]:
         """`pairs` grouped by input sizes (one compiled program per group), in chunks of `batch`."""

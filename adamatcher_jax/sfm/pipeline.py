@@ -61,6 +61,10 @@ class ReconstructionError(RuntimeError):
 class Settings:
     weights: str | None = None  # None: the bundled model
     resize: int = 640
+    # pad every image to a square (one compiled program for landscape and portrait images alike)
+    # instead of only to multiples of 32: a 3:2 photo at 640 px then has 6400 instead of 4480 coarse
+    # cells, and the pair's [L0, L1] assignment twice the entries
+    square: bool = False
     pairs: str = "exhaustive"
     camera: str = "single"  # single | per-image
     intrinsics: str | None = None
@@ -238,15 +242,15 @@ def weights_id(s: Settings) -> str:
     return f"{w.name} sha256 {_sha(w)}" if w.is_file() else str(w)
 
 
-def model_matcher(weights: str | None, resize: int, read=None):
+def model_matcher(weights: str | None, resize: int, read=None, *, square: bool = False):
     """A `CollectionMatcher` of the weights (None: bundled) whose names are image paths (or what
-    `read(name)` turns into a path), prepared at `resize` as `reconstruct` prepares them."""
+    `read(name)` turns into a path), prepared at `resize` (and `square`) as `reconstruct` prepares them."""
     from .. import io
     from ..convert import load_official
     from .matching import CollectionMatcher
 
     read = read or (lambda n: n)
-    return CollectionMatcher(load_official(weights_path(weights)), lambda n: io.prepare(io.read_image(read(n)), resize, square=True))
+    return CollectionMatcher(load_official(weights_path(weights)), lambda n: io.prepare(io.read_image(read(n)), resize, square=square))
 
 
 @dataclass
@@ -257,6 +261,7 @@ class Matched:
     backbone_runs: int
     devices: int
     seconds: float
+    input_sizes: dict[str, int] = field(default_factory=dict)  # "HxW" of the model inputs -> images
 
 
 def stage_screening(out: Path, matcher, names, pairs, screen, log) -> tuple[list[tuple[str, str]], dict | None, float]:
@@ -295,7 +300,7 @@ def stage_matching(out: Path, images_dir: Path, names, pairs, s: Settings, match
         f"{len(names)} images, {len(pairs)} pairs ({s.pairs}); {len(mine) - len(todo)} already matched"
         + (f" (process {pid} of {nproc})" if nproc > 1 else "")
     )
-    backbone_runs, devices = 0, len(jax.local_devices())
+    backbone_runs, devices, sizes = 0, len(jax.local_devices()), {}
     if todo:
         from ..progress import Progress
 
@@ -316,9 +321,10 @@ def stage_matching(out: Path, images_dir: Path, names, pairs, s: Settings, match
             matcher.match(todo, batch=s.batch, log=log, on_result=on_result)
             backbone_runs = matcher.stats.backbone_runs
             devices = len(matcher.devices)
+            sizes = matcher.input_sizes()
         if bar:
             bar.close()
-    return Matched(len(mine), backbone_runs, devices, time.perf_counter() - t)
+    return Matched(len(mine), backbone_runs, devices, time.perf_counter() - t, sizes)
 
 
 @dataclass
@@ -457,7 +463,7 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
     _sync("out dir ready")
     (out / "matches").mkdir(exist_ok=True)
     seconds = {}
-    matcher = None if s.sift else model_matcher(s.weights, s.resize, lambda n: images_dir / n)
+    matcher = None if s.sift else model_matcher(s.weights, s.resize, lambda n: images_dir / n, square=s.square)
     pairs, screening, t = stage_screening(out, matcher, names, pairs, screen, log)
     if screen is not None:
         seconds["screening"] = t
@@ -508,6 +514,7 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
             "mean_length": float(np.mean(kp.track_lengths)) if kp.track_lengths else 0.0,
         },
         "backbone_runs": matched.backbone_runs,
+        "model_input_sizes": matched.input_sizes,
         "resumed": bool(resumed),
         "processes": nproc,
         "local_devices": matched.devices,
