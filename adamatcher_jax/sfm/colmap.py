@@ -126,7 +126,12 @@ def verify(db_path: Path, pairs_path: Path, *, seed: int = 0, min_inlier_ratio: 
     Returns the number of pairs COLMAP stored a geometry for (rejected ones included)."""
     pycolmap = require_pycolmap()
     opts = pycolmap.TwoViewGeometryOptions()
-    opts.ransac.max_num_trials = 20000
+    # COLMAP's default number of trials. On pairs that do not overlap RANSAC always runs them all
+    # (no model ever reaches the confidence), so the verification's time is proportional to it: on
+    # the mixed fountain-P11 + Herz-Jesus-P8 folder (171 pairs) 20000 trials took 66.6 s, 10000
+    # 28.7 s, with 76 and 75 pairs verified (the one lost: 112 inliers of 721 matches, 15.5 %) and
+    # no cross-scene pair either way (docs/history/measurement_log.md, 2026-12-24)
+    opts.ransac.max_num_trials = 10000
     opts.ransac.random_seed = seed
     opts.min_inlier_ratio = min(0.1, min_inlier_ratio)
     with pycolmap.ostream():

@@ -62,8 +62,8 @@ class Settings:
     weights: str | None = None  # None: the bundled model
     resize: int = 640
     # pad every image to a square (one compiled program for landscape and portrait images alike)
-    # instead of only to multiples of 32: a 3:2 photo at 640 px then has 6400 instead of 4480 coarse
-    # cells, and the pair's [L0, L1] assignment twice the entries
+    # instead of resizing it to sides that are multiples of 32 only: a 3:2 photo at 640 px then has
+    # 6400 instead of 4160 coarse cells, and the pair's [L0, L1] assignment 2.4x the entries
     square: bool = False
     pairs: str = "exhaustive"
     camera: str = "single"  # single | per-image
