@@ -184,7 +184,9 @@ def test_mixed_folder_verifies_no_cross_scene_pair(tmp_path):
     from adamatcher_jax.sfm.pipeline import Settings, reconstruct
 
     folder, out = _mixed(tmp_path), tmp_path / "out"
-    s = reconstruct(folder, out, Settings(resize=256, ply=False), log=lambda m: None, progress=False)
+    # square inputs: at this small size they reconstruct more reliably than the default (the
+    # three frames of each scene are two apart; without padding the mapper once registered none)
+    s = reconstruct(folder, out, Settings(resize=256, square=True, ply=False), log=lambda m: None, progress=False)
     cross = {k: v for k, v in s["verification"]["pairs"].items() if k.split()[0][0] != k.split()[1][0]}
     assert len(cross) == 9 and not any(v["verified"] for v in cross.values()), cross
     assert s["pairs_verified"] == sum(v["verified"] for v in s["verification"]["pairs"].values()) >= 5
