@@ -86,5 +86,5 @@ def main(argv=None) -> int:
 if __name__ == "__main__":
     from adamatcher_jax.runtime import restart_with_huge_pages  # (XLA:CPU's large buffers; adamatcher_jax/runtime.py)
 
-    restart_with_huge_pages(sys.argv)
+    restart_with_huge_pages()
     sys.exit(main())

@@ -629,11 +629,15 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv=None) -> int:
-    if argv is None:  # the command itself (not a call from Python): restart with huge pages where they help
-        from .runtime import restart_with_huge_pages
+def entry() -> int:
+    """The `adamatcher-jax` command: restarted with huge pages where they help (`runtime`), then `main()`."""
+    from .runtime import restart_with_huge_pages
 
-        restart_with_huge_pages(["-m", "adamatcher_jax.cli", *sys.argv[1:]])
+    restart_with_huge_pages()
+    return main()
+
+
+def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
@@ -651,4 +655,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(entry())

@@ -24,6 +24,7 @@ Only memory placement changes: every result is bitwise the same.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 from pathlib import Path
@@ -60,10 +61,14 @@ def glibc_version() -> tuple[int, int] | None:
         return None
 
 
+def _tunable_value(env) -> str | None:
+    values = [item.split("=", 1) for item in env.get("GLIBC_TUNABLES", "").split(":")]
+    return next((v[1] if len(v) > 1 else "" for v in values if v[0] == TUNABLE), None)
+
+
 def tunable_set(env=None) -> bool:
-    """Whether `GLIBC_TUNABLES` of `env` (default: this process's) sets the huge-page tunable."""
-    env = os.environ if env is None else env
-    return any(item.split("=", 1)[0] == TUNABLE for item in env.get("GLIBC_TUNABLES", "").split(":"))
+    """Whether `GLIBC_TUNABLES` of `env` (default: this process's) sets the huge-page tunable (any value)."""
+    return _tunable_value(os.environ if env is None else env) is not None
 
 
 def huge_pages_help(env=None, *, mode: str | None = None, glibc: tuple[int, int] | None = None) -> bool:
@@ -81,6 +86,8 @@ def huge_pages() -> str:
     if mode == "always":
         return "always"
     if tunable_set():
+        if _tunable_value(os.environ) not in ("1", "2"):
+            return f"off ({TUNABLE}={_tunable_value(os.environ)} in GLIBC_TUNABLES)"
         return "on" if mode == "madvise" else f"off (transparent huge pages: {mode or 'unknown'})"
     if glibc_version() is None or glibc_version() < (2, 35):
         return "off (needs glibc >= 2.35)"
@@ -98,18 +105,20 @@ def with_huge_pages(env) -> dict:
     return env
 
 
-def restart_with_huge_pages(argv: list[str]) -> None:
-    """Replace this process by `python argv...` started with the tunable, where it helps and the
-    user did not opt out; returns (doing nothing) otherwise, or if the restart cannot be made.
-    Call it first thing in a program's entry point, before anything else has run: the new process
-    starts from the beginning (same PID, same arguments, same standard streams)."""
-    if opted_out() or os.environ.get(RESTARTED) or not huge_pages_help():
+def restart_with_huge_pages() -> None:
+    """Replace this process by the same command (`sys.orig_argv`: the interpreter's options and the
+    program's arguments) started with the tunable, where it helps and the user did not opt out;
+    returns (doing nothing) otherwise, or if the restart cannot be made. Call it first thing in a
+    program's entry point, before anything else has run: the new process starts from the
+    beginning (same PID, same arguments, same standard streams)."""
+    if opted_out() or os.environ.get(RESTARTED) or not huge_pages_help() or not sys.executable:
         return
     env = with_huge_pages(os.environ)
     env[RESTARTED] = "1"
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):  # closed or missing streams: nothing was written yet
+            stream.flush()
     try:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os.execve(sys.executable, [sys.executable, *argv], env)
-    except OSError:  # no executable to restart (embedded interpreter, ...): carry on as we are
+        os.execve(sys.executable, sys.orig_argv, env)
+    except (OSError, TypeError, ValueError):  # no executable to restart (embedded interpreter, ...)
         return

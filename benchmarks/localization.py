@@ -148,5 +148,5 @@ if __name__ == "__main__":
     # as `adamatcher-jax localize` does (both matchers run in this process with the same setting)
     from adamatcher_jax.runtime import restart_with_huge_pages
 
-    restart_with_huge_pages(sys.argv)
+    restart_with_huge_pages()
     raise SystemExit(main())

@@ -212,5 +212,5 @@ if __name__ == "__main__":
     # as `adamatcher-jax` does (COLMAP's pipeline runs in the same process with the same setting)
     from adamatcher_jax.runtime import restart_with_huge_pages
 
-    restart_with_huge_pages(sys.argv)
+    restart_with_huge_pages()
     main()

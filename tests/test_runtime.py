@@ -23,6 +23,7 @@ def test_the_tunable_is_added_to_the_others_once():
     # a value the user chose is kept (0 included: their choice)
     assert runtime.with_huge_pages({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}) == {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}
     assert runtime.tunable_set({"GLIBC_TUNABLES": "a.b=1:glibc.malloc.hugetlb=2"})
+    assert runtime.tunable_set({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"})  # set (to off): the user's choice
     assert not runtime.tunable_set({"GLIBC_TUNABLES": "glibc.malloc.hugetlbx=1"}) and not runtime.tunable_set({})
 
 
@@ -43,6 +44,13 @@ def test_when_a_restart_helps(mode, glibc, env, expected):
     assert runtime.huge_pages_help(env, mode=mode, glibc=glibc) is expected
 
 
+def test_a_tunable_set_to_off_is_reported_off(monkeypatch):
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=0")
+    assert runtime.huge_pages() != "on"
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=1")
+    assert runtime.huge_pages() in ("on", "always") or runtime.huge_pages().startswith("off (transparent")
+
+
 def test_thp_mode_reads_the_bracketed_word(tmp_path):
     f = tmp_path / "enabled"
     f.write_text("always [madvise] never\n")
@@ -60,25 +68,28 @@ def _starts(tmp_path, cmd, **env_extra):
     site = tmp_path / "site"
     site.mkdir(exist_ok=True)
     (site / "sitecustomize.py").write_text(
-        "import os\n"
+        "import os, sys\n"
         f"with open({str(log)!r}, 'a') as f:\n"
-        "    f.write(repr((os.environ.get('GLIBC_TUNABLES'), os.environ.get('ADAMATCHER_JAX_RESTARTED'))) + '\\n')\n"
+        "    f.write(repr((os.environ.get('GLIBC_TUNABLES'), os.environ.get('ADAMATCHER_JAX_RESTARTED'), sys.orig_argv[1:])) + '\\n')\n"
     )
     env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", runtime.RESTARTED, runtime.OPT_OUT)}
     env.update(PYTHONPATH=os.pathsep.join([str(site), str(REPO)]), **env_extra)
     r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    return [eval(line) for line in log.read_text().splitlines()], r.stdout  # noqa: S307 -- our own repr
+    starts = [eval(line) for line in log.read_text().splitlines()]  # noqa: S307 -- our own repr
+    assert all(s[2] == starts[0][2] for s in starts), starts  # the same interpreter options and arguments
+    return [s[:2] for s in starts], r.stdout
 
 
 @pytest.mark.skipif(not HELPS, reason="huge pages would not help on this machine (needs Linux, glibc >= 2.35, THP 'madvise')")
 @pytest.mark.parametrize(
     "cmd",
     [
-        [sys.executable, "-m", "adamatcher_jax.cli", "--version"],
+        [sys.executable, "-u", "-m", "adamatcher_jax.cli", "--version"],
+        [sys.executable, os.path.join(os.path.dirname(sys.executable), "adamatcher-jax"), "--version"],
         [sys.executable, "train.py", "--config", "configs/tiny_smoke.json", "--out", "x", "--print-config"],
     ],
-    ids=["cli", "train"],
+    ids=["cli", "console-script", "train"],
 )
 def test_the_commands_restart_once_with_huge_pages(tmp_path, cmd):
     starts, out = _starts(tmp_path, cmd)
@@ -95,16 +106,18 @@ def test_the_commands_restart_once_with_huge_pages(tmp_path, cmd):
 
 
 def test_a_call_from_python_never_restarts(monkeypatch, capsys):
-    """`cli.main([...])` from a program (tests, notebooks) must not replace that process."""
+    """`cli.main(...)` from a program (tests, notebooks) must not replace that process; only the
+    command's entry point (`cli.entry`, the console script and `python -m`) restarts."""
     from adamatcher_jax import cli
 
     calls = []
-    monkeypatch.setattr(runtime, "restart_with_huge_pages", calls.append)
-    with pytest.raises(SystemExit):
-        cli.main(["--version"])
-    assert calls == []
+    monkeypatch.setattr(runtime, "restart_with_huge_pages", lambda: calls.append(1))
     monkeypatch.setattr(sys, "argv", ["adamatcher-jax", "--version"])
-    with pytest.raises(SystemExit):
-        cli.main()
-    assert calls == [["-m", "adamatcher_jax.cli", "--version"]]
+    for call in (lambda: cli.main(["--version"]), cli.main):
+        with pytest.raises(SystemExit):
+            call()
+    assert calls == []
+    with pytest.raises(SystemExit):  # the console script's entry point restarts first
+        cli.entry()
+    assert calls == [1]
     assert "adamatcher-jax" in capsys.readouterr().out

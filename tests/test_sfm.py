@@ -423,3 +423,13 @@ def test_two_processes_write_the_same_database_as_one(small, tmp_path):
         np.testing.assert_allclose(k1[n], k2[n], atol=1e-3)
     for p in m1:
         np.testing.assert_array_equal(m1[p], m2[p])
+
+
+def test_an_interrupted_run_of_an_earlier_version_still_matches_its_settings():
+    """run.json written before `square` existed: those runs padded to squares, and resume as such."""
+    from adamatcher_jax.sfm.pipeline import _stamp_of
+
+    old = {"images": ["a.jpg"], "settings": {"resize": 640}, "weights": "w"}
+    assert _stamp_of(old) == {"images": ["a.jpg"], "settings": {"resize": 640, "square": True}, "weights": "w"}
+    new = {"images": ["a.jpg"], "settings": {"resize": 640, "square": False}, "weights": "w"}
+    assert _stamp_of(new) == new

@@ -120,13 +120,21 @@ def _sha(path) -> str:
     return h.hexdigest()[:16]
 
 
+def _stamp_of(old: dict) -> dict:
+    """A run.json read back, with the settings added since it was written at the values runs had
+    before them (square padding), so that an interrupted run of an earlier version still resumes."""
+    if isinstance(old.get("settings"), dict) and "square" not in old["settings"]:
+        old = {**old, "settings": {**old["settings"], "square": True}}
+    return old
+
+
 def _prepare_out(out: Path, stamp: dict, overwrite: bool, log) -> bool:
     """Create OUT_DIR, or resume an interrupted run of the same settings. Returns True on resume."""
     if out.exists() and not out.is_dir():
         raise ReconstructionError(f"OUT_DIR is a file: {out}")
     if out.exists() and any(out.iterdir()):
         run = out / "run.json"
-        same = run.exists() and json.loads(run.read_text()) == stamp
+        same = run.exists() and _stamp_of(json.loads(run.read_text())) == stamp
         finished = (out / "summary.json").exists()
         if overwrite:
             for p in [out / n for n in OUR_FILES] + sorted(out.glob("colmap.log.*")):
