@@ -82,14 +82,14 @@ def huge_pages_help(env=None, *, mode: str | None = None, glibc: tuple[int, int]
 def huge_pages() -> str:
     """How this process's large allocations are backed: 'on' (the tunable was set at start),
     'always' (the kernel gives huge pages to every large mapping), or 'off (...)' with the reason."""
-    mode = thp_mode()
+    mode, value, glibc = thp_mode(), _tunable_value(os.environ), glibc_version()
     if mode == "always":
         return "always"
-    if tunable_set():
-        if _tunable_value(os.environ) not in ("1", "2"):
-            return f"off ({TUNABLE}={_tunable_value(os.environ)} in GLIBC_TUNABLES)"
+    if value is not None:
+        if value not in ("1", "2"):
+            return f"off ({TUNABLE}={value} in GLIBC_TUNABLES)"
         return "on" if mode == "madvise" else f"off (transparent huge pages: {mode or 'unknown'})"
-    if glibc_version() is None or glibc_version() < (2, 35):
+    if glibc is None or glibc < (2, 35):
         return "off (needs glibc >= 2.35)"
     if mode != "madvise":
         return f"off (transparent huge pages: {mode or 'unknown'})"

@@ -427,9 +427,9 @@ def test_two_processes_write_the_same_database_as_one(small, tmp_path):
 
 def test_an_interrupted_run_of_an_earlier_version_still_matches_its_settings():
     """run.json written before `square` existed: those runs padded to squares, and resume as such."""
-    from adamatcher_jax.sfm.pipeline import _stamp_of
+    from adamatcher_jax.sfm.pipeline import run_stamp
 
     old = {"images": ["a.jpg"], "settings": {"resize": 640}, "weights": "w"}
-    assert _stamp_of(old) == {"images": ["a.jpg"], "settings": {"resize": 640, "square": True}, "weights": "w"}
+    assert run_stamp(old) == {"images": ["a.jpg"], "settings": {"resize": 640, "square": True}, "weights": "w"}
     new = {"images": ["a.jpg"], "settings": {"resize": 640, "square": False}, "weights": "w"}
-    assert _stamp_of(new) == new
+    assert run_stamp(new) == new

@@ -88,7 +88,9 @@ def read_model(recon_dir, images: str | None = None) -> Model:
             "give the OUT_DIR of a finished reconstruct run"
         )
     try:
-        stamp = json.loads(run.read_text())
+        from .pipeline import run_stamp
+
+        stamp = run_stamp(json.loads(run.read_text()))
         settings = stamp["settings"]
         summary = json.loads((folder / "summary.json").read_text()) if (folder / "summary.json").is_file() else {}
     except (ValueError, KeyError) as e:
@@ -237,7 +239,7 @@ def localize(recon_dir, queries, out_dir, settings: LocalizeSettings | None = No
     rs = model.settings
     sift = bool(rs.get("sift")) if s.sift is None else s.sift
     resize = s.resize or rs.get("resize", 640)
-    square = bool(rs.get("square", True))  # prepared as the reconstruction's images (runs before the setting: square)
+    square = bool(rs["square"])  # prepared as the reconstruction's images
     radius_px = s.radius if s.radius is not None else rs.get("merge_radius", 2.0)
     db_names = sorted(model.points)
     qnames = [p.name for p in paths]

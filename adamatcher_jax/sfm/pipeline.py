@@ -120,9 +120,10 @@ def _sha(path) -> str:
     return h.hexdigest()[:16]
 
 
-def _stamp_of(old: dict) -> dict:
+def run_stamp(old: dict) -> dict:
     """A run.json read back, with the settings added since it was written at the values runs had
-    before them (square padding), so that an interrupted run of an earlier version still resumes."""
+    before them (square padding), so that an interrupted run of an earlier version still resumes
+    and `localize` prepares images as that run did."""
     if isinstance(old.get("settings"), dict) and "square" not in old["settings"]:
         old = {**old, "settings": {**old["settings"], "square": True}}
     return old
@@ -134,7 +135,7 @@ def _prepare_out(out: Path, stamp: dict, overwrite: bool, log) -> bool:
         raise ReconstructionError(f"OUT_DIR is a file: {out}")
     if out.exists() and any(out.iterdir()):
         run = out / "run.json"
-        same = run.exists() and _stamp_of(json.loads(run.read_text())) == stamp
+        same = run.exists() and run_stamp(json.loads(run.read_text())) == stamp
         finished = (out / "summary.json").exists()
         if overwrite:
             for p in [out / n for n in OUR_FILES] + sorted(out.glob("colmap.log.*")):
