@@ -12,6 +12,12 @@ order of a few float32 reductions changes (the parity tests hold).
 * `compiler_options(platform)`: the dict for `jax.jit(..., compiler_options=...)` -- empty off
   the CPU, when the installed XLA has no such option, when `XLA_FLAGS` already sets it (the
   user's choice wins), or with the opt-out `ADAMATCHER_JAX_YNN_FUSIONS=1`.
+* Fast compiles, `ADAMATCHER_JAX_FAST_COMPILE=1` (CPU, off by default): also LLVM's optimisation
+  level 0 and no XLA:CPU fusion emitters (which build an MLIR pipeline per fused kernel), for
+  programs compiled once and run a few times -- notebooks, tests, short experiments. On one core
+  of a 2-core AMD EPYC (2026-12-24), the tiny preset's training step at 256 px: compile 54 -> 17 s
+  of CPU time, the step 1.2 -> 3.0 s (docs/PERFORMANCE.md). IEEE float semantics either way (no
+  fast math); results agree to float32 rounding, not bit for bit.
 * `jit(fn, **kw)`: `jax.jit` with those options for the default backend. `Matcher`, the
   training step and the evaluation use it; pass the same options when you jit
   `adamatcher_jax.functional(...)`'s `apply` yourself:
@@ -29,20 +35,31 @@ import os
 OPTION = "xla_cpu_experimental_ynn_fusion_type"
 OPT_OUT = "ADAMATCHER_JAX_YNN_FUSIONS"
 CPU_OPTIONS = {OPTION: ""}  # the empty list: no YNNPACK library fusions
+FAST_COMPILE = "ADAMATCHER_JAX_FAST_COMPILE"
+FAST_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+
+
+def _on(name: str) -> bool:
+    return os.environ.get(name, "").strip().lower() not in ("", "0", "false", "no")
 
 
 def opted_out() -> bool:
-    return os.environ.get(OPT_OUT, "").strip().lower() not in ("", "0", "false", "no")
+    return _on(OPT_OUT)
+
+
+def fast_compile() -> bool:
+    """Whether `ADAMATCHER_JAX_FAST_COMPILE` asks for fast compiles."""
+    return _on(FAST_COMPILE)
 
 
 @functools.cache
-def _supported() -> bool:
-    """Whether the installed XLA knows the option (it raises INVALID_ARGUMENT otherwise)."""
+def _supported(options: tuple) -> bool:
+    """Whether the installed XLA knows the options (it raises INVALID_ARGUMENT otherwise)."""
     import jax
 
     try:
         x = jax.device_put(1.0, jax.local_devices(backend="cpu")[0])
-        jax.jit(lambda x: x + 1, compiler_options=CPU_OPTIONS).lower(x).compile()
+        jax.jit(lambda x: x + 1, compiler_options=dict(options)).lower(x).compile()
     except Exception:  # noqa: BLE001 -- older jaxlib: unknown option / no compiler_options
         return False
     return True
@@ -50,15 +67,21 @@ def _supported() -> bool:
 
 def compiler_options(platform: str | None = None) -> dict:
     """Compile options for a jitted function of this library on `platform` (default backend)."""
-    if opted_out() or OPTION in os.environ.get("XLA_FLAGS", ""):
+    flags = os.environ.get("XLA_FLAGS", "")
+    want = {}
+    if not opted_out() and OPTION not in flags:
+        want.update(CPU_OPTIONS)
+    if fast_compile():
+        want.update({k: v for k, v in FAST_COMPILE_OPTIONS.items() if k not in flags})
+    if not want:
         return {}
     if platform is None:
         import jax
 
         platform = jax.default_backend()
-    if platform != "cpu" or not _supported():
+    if platform != "cpu":
         return {}
-    return dict(CPU_OPTIONS)
+    return {k: v for k, v in want.items() if _supported(((k, v),))}
 
 
 def jit(fn, *, platform: str | None = None, **kw):

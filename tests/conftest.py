@@ -1,14 +1,35 @@
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+FUSION_EMITTERS_ENV = "ADAMATCHER_TEST_FUSION_EMITTERS_FLAG"  # "1"/"0": the probe's answer, inherited
 
-def xla_flags(devices: int = 1) -> str:
-    """The XLA flags of the tests (and of the processes they start) with `devices` host devices.
+
+def _fusion_emitters_flag() -> str:
+    """`--xla_cpu_use_fusion_emitters=false` where the installed XLA knows it (an unknown XLA flag
+    aborts the process; probed once). For the processes of `jax.pmap`, which takes no compile
+    options: the library's jitted functions get it from `ADAMATCHER_JAX_FAST_COMPILE` (below)."""
+    if FUSION_EMITTERS_ENV not in os.environ:
+        flag = "--xla_cpu_use_fusion_emitters=false"
+        probe = subprocess.run(
+            [sys.executable, "-c", "import jax; jax.jit(lambda x: x + 1)(1.0).block_until_ready()"],
+            env=dict(os.environ, XLA_FLAGS=flag, JAX_PLATFORMS="cpu"),
+            capture_output=True,
+            timeout=120,
+        )
+        os.environ[FUSION_EMITTERS_ENV] = "1" if probe.returncode == 0 else "0"
+    return " --xla_cpu_use_fusion_emitters=false" if os.environ[FUSION_EMITTERS_ENV] == "1" else ""
+
+
+def xla_flags(devices: int = 1, *, pmap: bool = False) -> str:
+    """The XLA flags of the tests (and of the processes they start) with `devices` host devices;
+    pmap: for a process that runs `jax.pmap` (`_fusion_emitters_flag`).
 
     LLVM's backend optimisation level 0: the suite is compile bound (each test compiles a model or
     a training step and runs it a few times), and at level 0 XLA CPU compiles ~2x faster but runs
@@ -18,10 +39,18 @@ def xla_flags(devices: int = 1) -> str:
     test_transforms + test_bf16 + test_cli 622 -> 450 s (level 1: 302 s for the first two). No
     fast-math setting: float semantics stay IEEE, so every tolerance and bit-identity test applies;
     users' programs (the default level) are the ones the benchmarks time."""
-    return f"--xla_force_host_platform_device_count={devices} --xla_backend_optimization_level=0"
+    flags = f"--xla_force_host_platform_device_count={devices} --xla_backend_optimization_level=0"
+    return flags + (_fusion_emitters_flag() if pmap else "")
 
 
 os.environ.setdefault("XLA_FLAGS", xla_flags(1))
+# The library's fast compiles (`adamatcher_jax.xla_options`: no XLA:CPU fusion emitters) for its
+# jitted programs: tiny training step at 256 px on one core of the 2-core CI machine, compile
+# 39.0 -> 17.3 s, the step 2.25 -> 3.05 s (the tests run each program a few times); full suite
+# 28.4 -> 24.5 min in pytest with the flag on every compile. Eager operations keep XLA's default
+# emitters: the teacher-forced parity of the fine stage runs eagerly, and its heatmap logits are
+# 8e-6 from the official ones with them (1.1e-5 without, above the 1e-5 the fixtures' README sets).
+os.environ.setdefault("ADAMATCHER_JAX_FAST_COMPILE", "1")
 # Compilation cache of the test run: training steps take ~1 min to compile on 2 CPU cores, and the
 # tests (their two xdist workers and the subprocesses they start) compile the same programs several
 # times. One fresh temporary folder per run, made by the first process that loads this file (the

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from adamatcher_jax import AdaMatcher, tiny
+from adamatcher_jax import AdaMatcher, tiny, xla_options
 from adamatcher_jax.api import functional
 from adamatcher_jax.bundled import DEFAULT_MODEL
 from adamatcher_jax.convert import load_official
@@ -53,8 +53,8 @@ def test_bf16_layers_compute_in_bf16_and_track_float32(pair):
     assert convs and all("bf16" in ln for ln in convs)  # every convolution
     assert sum("bf16" in ln for ln in dots) > len(dots) // 2  # the layers' matmuls (similarities stay f32)
     assert "bf16" not in str(jax.make_jaxpr(a32)(v32, im0, im1))  # the parity path has no bf16 at all
-    m32, i32 = jax.jit(a32)(v32, im0, im1)
-    m16, i16 = jax.jit(a16)(v16, im0, im1)
+    m32, i32 = xla_options.jit(a32)(v32, im0, im1)
+    m16, i16 = xla_options.jit(a16)(v16, im0, im1)
     for out in (m16.covisibility0, i16.coarse.scores.p0, m16.keypoints0):
         assert out.dtype == jnp.float32
     y32, y16 = np.asarray(i32.interaction.y0), np.asarray(i16.interaction.y0, np.float32)

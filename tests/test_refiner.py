@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from adamatcher_jax import AdaMatcher, tiny
+from adamatcher_jax import AdaMatcher, tiny, xla_options
 from adamatcher_jax.refiner import Refiner, matches_from_scores, refine_matches, scale_from_matches
 
 from .conftest import REPO
@@ -45,7 +45,7 @@ def test_the_matchers_own_coarse_matches_give_its_own_refinement(model, images):
     c0, c1 = np.asarray(st.slots.cell0), np.asarray(st.slots.cell1)
     k0 = 8.0 * np.stack([c0 % w, c0 // w], -1).astype(np.float32)
     k1 = 8.0 * np.stack([c1 % w, c1 // w], -1).astype(np.float32)
-    r = jax.jit(lambda a, b, c, d, v: refine_matches(model, a, b, c, d, v, scale_from="coarse"))(im0, im1, k0, k1, st.slots.valid)
+    r = xla_options.jit(lambda a, b, c, d, v: refine_matches(model, a, b, c, d, v, scale_from="coarse"))(im0, im1, k0, k1, st.slots.valid)
     assert int(r.direction) == int(out.direction) and float(r.scale) == float(out.scale)
     np.testing.assert_array_equal(np.asarray(r.valid), valid)
     for got, want in ((r.keypoints0, out.keypoints0), (r.keypoints1, out.keypoints1)):

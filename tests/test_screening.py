@@ -5,13 +5,12 @@ down to a folder that mixes two Strecha scenes."""
 import json
 import shutil
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
 
-from adamatcher_jax import io
+from adamatcher_jax import io, xla_options
 from adamatcher_jax.config import tiny
 from adamatcher_jax.nn.model import AdaMatcher
 from adamatcher_jax.sfm.screening import Screen, parse_screen, select
@@ -101,10 +100,10 @@ def test_covisibility_features_equal_the_full_forward(tiny_model):
     mask1 = np.zeros((128, 96), bool)
     mask1[:100, :80] = True
     m = tiny_model
-    _, stages = jax.jit(lambda a, b, mb: m(a, b, None, mb, return_intermediates=True))(im0, im1, mask1)
+    _, stages = xla_options.jit(lambda a, b, mb: m(a, b, None, mb, return_intermediates=True))(im0, im1, mask1)
     f8_0, _ = m.image_features(im0)
     f8_1, _ = m.image_features(im1)
-    cas0, cas1 = jax.jit(m.covisibility_features)(f8_0, f8_1, None, mask1)
+    cas0, cas1 = xla_options.jit(m.covisibility_features)(f8_0, f8_1, None, mask1)
     np.testing.assert_allclose(np.asarray(cas0), np.asarray(stages.interaction.cas0), atol=1e-6)
     np.testing.assert_allclose(np.asarray(cas1), np.asarray(stages.interaction.cas1), atol=1e-6)
     assert np.all(np.asarray(cas1)[~mask1[::8, ::8]] == 0) and np.asarray(cas1)[mask1[::8, ::8]].min() > 0

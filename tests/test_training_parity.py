@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from adamatcher_jax import xla_options
 from adamatcher_jax.convert import export_official, torch_key
 from adamatcher_jax.losses import adamatcher_loss
 from adamatcher_jax.matching import assignment, refinement
@@ -82,7 +83,7 @@ def compute(case, model):
     gd, params, rest = nnx.split(model, nnx.Param, ...)
     model.eval()
 
-    @jax.jit
+    @xla_options.jit  # the library's compile options (the suite's fast compiles, conftest.py)
     def step(params, rest, batch, forced):
         m = nnx.merge(gd, params, rest)
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from adamatcher_jax import xla_options
 from adamatcher_jax.api import functional
 from adamatcher_jax.config import tiny
 from adamatcher_jax.nn.model import AdaMatcher
@@ -23,7 +24,7 @@ def tiny_model():
 @pytest.fixture(scope="module")
 def jitted(tiny_model):
     apply, var = functional(tiny_model)
-    return apply, jax.jit(apply), var
+    return apply, xla_options.jit(apply), var
 
 
 def _images(seed, h=64, w=96):
@@ -74,7 +75,7 @@ def test_vmap_equals_loop(jitted):
     apply, f, var = jitted
     a0, a1 = _images(1)
     b0, b1 = _images(2)
-    batched = jax.jit(jax.vmap(apply, in_axes=(None, 0, 0)))(var, np.stack([a0, b0]), np.stack([a1, b1]))
+    batched = xla_options.jit(jax.vmap(apply, in_axes=(None, 0, 0)))(var, np.stack([a0, b0]), np.stack([a1, b1]))
     for i, single in enumerate((f(var, a0, a1), f(var, b0, b1))):
         _assert_tree_close(jax.tree.map(lambda x, i=i: x[i], batched), single)
 
@@ -93,7 +94,7 @@ def test_vmap_with_batch_axis_keeps_one_canvas_and_equals_loop(tiny_model, jitte
     plain = jax.vmap(apply, in_axes=(None, 0, 0))
     n_cond = lambda fn: str(jax.make_jaxpr(fn)(var, x0, x1)).count("cond[")
     assert n_cond(with_axis) > n_cond(plain)
-    batched = jax.jit(with_axis)(var, x0, x1)
+    batched = xla_options.jit(with_axis)(var, x0, x1)
     for i, single in enumerate((f(var, a0, a1), f(var, b0, b1))):
         _assert_tree_close(jax.tree.map(lambda x, i=i: x[i], batched), single)
 
@@ -136,7 +137,7 @@ def test_gradients_finite_tiny(tiny_model):
         cas = jnp.mean(out.covisibility0) + jnp.mean(out.covisibility1)
         return cas + jnp.sum(jnp.where(out.valid, out.confidence, 0.0))
 
-    gp, gi = jax.jit(jax.grad(loss, argnums=(0, 1)))(params, jnp.asarray(im0))
+    gp, gi = xla_options.jit(jax.grad(loss, argnums=(0, 1)))(params, jnp.asarray(im0))
     leaves = jax.tree.leaves(gp)
     assert all(np.isfinite(np.asarray(x)).all() for x in leaves)
     assert any(np.abs(np.asarray(x)).max() > 0 for x in leaves)
@@ -157,8 +158,8 @@ def test_refined_keypoints_carry_gradients(official_model):
         kp = jnp.where(out.direction == 1, out.keypoints0, out.keypoints1)
         return jnp.sum(jnp.where(out.valid[:, None], kp, 0.0)), out
 
-    (val, out), (gp, gi) = jax.jit(jax.value_and_grad(refined, argnums=(0, 1), has_aux=True))(params, jnp.asarray(im0))
-    ref = jax.jit(infer)((params, rest), im0, im1)
+    (val, out), (gp, gi) = xla_options.jit(jax.value_and_grad(refined, argnums=(0, 1), has_aux=True))(params, jnp.asarray(im0))
+    ref = xla_options.jit(infer)((params, rest), im0, im1)
     _assert_same_matches_any_slot_order(out, ref, atol=1e-3)  # the differentiable path computes the same matches
     assert int(out.valid.sum()) == 191
     head = gp["fine_module"]["heatmap_conv_3"]["kernel"][...]
@@ -176,7 +177,7 @@ def test_one_to_one_assignment_is_mutual():
     rng = np.random.default_rng(0)
     img = rng.uniform(0, 1, (128, 128, 3)).astype(np.float32)
     model = AdaMatcher(dataclasses.replace(tiny(), assignment="one_to_one", one_to_one_threshold=0.0), rngs=nnx.Rngs(0))
-    m = jax.jit(lambda a, b: model(a, b))(img, img)
+    m = xla_options.jit(lambda a, b: model(a, b))(img, img)
     v = np.asarray(m.valid)
     assert v.sum() > 0 and int(m.direction) == 0
     c0, c1 = np.asarray(m.cell0)[v], np.asarray(m.cell1)[v]

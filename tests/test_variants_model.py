@@ -4,13 +4,12 @@ batched (`match_batch`) and exported."""
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
 
-from adamatcher_jax import AdaMatcher, tiny
+from adamatcher_jax import AdaMatcher, tiny, xla_options
 from adamatcher_jax.api import functional
 from adamatcher_jax.convert import save_npz
 
@@ -45,7 +44,7 @@ def test_variant_trains(attention, interaction, extra):
         trained = nnx.merge(gd, state.params, state.rest)
         trained.eval()
         apply, variables = functional(trained)
-        out = jax.jit(apply)(variables, jnp.asarray(batch["image0"][0]), jnp.asarray(batch["image1"][0]))
+        out = xla_options.jit(apply)(variables, jnp.asarray(batch["image0"][0]), jnp.asarray(batch["image1"][0]))
         assert int(out.direction) == 0 and np.isfinite(np.asarray(out.keypoints0)).all()
 
 

@@ -16,6 +16,7 @@ from adamatcher_jax.nn.model import AdaMatcher
 
 def test_options_follow_platform_opt_out_and_user_flags(monkeypatch):
     monkeypatch.delenv(xla_options.OPT_OUT, raising=False)
+    monkeypatch.delenv(xla_options.FAST_COMPILE, raising=False)
     monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=0")
     assert xla_options.compiler_options("cpu") == {xla_options.OPTION: ""}
     assert xla_options.compiler_options("gpu") == {}
@@ -25,6 +26,41 @@ def test_options_follow_platform_opt_out_and_user_flags(monkeypatch):
     assert xla_options.compiler_options("cpu") == {xla_options.OPTION: ""}
     monkeypatch.setenv("XLA_FLAGS", f"--{xla_options.OPTION}=LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT")
     assert xla_options.compiler_options("cpu") == {}  # the user's own setting wins
+
+
+def test_fast_compile_adds_its_options_on_cpu_only(monkeypatch):
+    """ADAMATCHER_JAX_FAST_COMPILE=1 (the test suite sets it): LLVM level 0 and no fusion emitters on
+    the CPU (where this XLA knows them), nothing elsewhere; a level the user set in XLA_FLAGS wins."""
+    monkeypatch.delenv(xla_options.OPT_OUT, raising=False)
+    monkeypatch.setenv("XLA_FLAGS", "")
+    for off in ("", "0", "no"):
+        monkeypatch.setenv(xla_options.FAST_COMPILE, off)
+        assert xla_options.compiler_options("cpu") == {xla_options.OPTION: ""}
+    monkeypatch.setenv(xla_options.FAST_COMPILE, "1")
+    opts = xla_options.compiler_options("cpu")
+    assert opts == {xla_options.OPTION: "", **xla_options.FAST_COMPILE_OPTIONS}, opts  # this JAX knows both
+    assert xla_options.compiler_options("gpu") == {}
+    monkeypatch.setenv(xla_options.OPT_OUT, "1")
+    assert xla_options.compiler_options("cpu") == xla_options.FAST_COMPILE_OPTIONS
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=2")
+    assert xla_options.compiler_options("cpu") == {"xla_cpu_use_fusion_emitters": False}
+    # the options compile, and the program computes what the default compile does
+    x = jax.numpy.linspace(-3.0, 3.0, 4096).reshape(64, 64)
+
+    def f(x):
+        return jax.nn.gelu(x @ x.T, approximate=False).sum(axis=1) / jax.numpy.linalg.norm(x, axis=1)
+
+    seen, real = [], jax.jit
+
+    def spy(fn, **kw):
+        seen.append(kw.get("compiler_options"))
+        return real(fn, **kw)
+
+    monkeypatch.setattr(jax, "jit", spy)
+    fast = xla_options.jit(f)
+    monkeypatch.setattr(jax, "jit", real)
+    assert seen == [{"xla_cpu_use_fusion_emitters": False}]
+    np.testing.assert_allclose(np.asarray(fast(x)), np.asarray(jax.jit(f)(x)), rtol=1e-6)
 
 
 @pytest.fixture(scope="module")

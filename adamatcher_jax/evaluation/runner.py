@@ -38,24 +38,48 @@ def weights_digest(weights, model) -> str:
 
 
 class SIFTMatcher:
-    """OpenCV SIFT + ratio test, the classical baseline (shared/data/BASELINES.md settings)."""
+    """OpenCV SIFT + ratio test, the classical baseline (shared/data/BASELINES.md settings).
 
-    def __init__(self, features: int = 8000, ratio: float = 0.8, max_matches: int = 1024):
+    Each image's keypoints and descriptors are computed once and kept for the pairs that follow
+    (`cache_images` most recent images, keyed by path, size and modification time): benchmarks
+    reuse an image in several pairs (Strecha: 29 images in 49 pairs, 98 -> 29 extractions). SIFT
+    is deterministic for an image, so the matches are the same as without the cache."""
+
+    def __init__(self, features: int = 8000, ratio: float = 0.8, max_matches: int = 1024, cache_images: int = 64):
         self.features, self.ratio, self.max_matches = features, ratio, max_matches
         self.sift = cv2.SIFT_create(nfeatures=features)
+        self.cache_images = cache_images
+        self._cache: dict = {}  # (path, size, mtime) -> (keypoint xy [N, 2], descriptors [N, 128] | None)
 
     @property
     def settings(self):
         return {"matcher": "opencv-sift", "features": self.features, "ratio": self.ratio, "max_matches": self.max_matches}
 
+    def features_of(self, path):
+        """(keypoints xy [N, 2] float32, descriptors [N, 128] float32 or None) of one image."""
+        p = Path(path)
+        try:
+            st = p.stat()
+            key = (str(p.resolve()), st.st_size, st.st_mtime_ns)
+        except OSError:
+            key = None
+        if key is not None and key in self._cache:
+            self._cache[key] = self._cache.pop(key)  # most recently used last
+            return self._cache[key]
+        g = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if g is None:
+            raise ValueError(f"cannot read {path}")
+        kp, d = self.sift.detectAndCompute(g, None)
+        out = (np.array([k.pt for k in kp], np.float32).reshape(-1, 2), d)
+        if key is not None and self.cache_images > 0:
+            self._cache[key] = out
+            while len(self._cache) > self.cache_images:
+                self._cache.pop(next(iter(self._cache)))
+        return out
+
     def __call__(self, path0, path1):
-        g0 = cv2.imread(str(path0), cv2.IMREAD_GRAYSCALE)
-        g1 = cv2.imread(str(path1), cv2.IMREAD_GRAYSCALE)
-        if g0 is None or g1 is None:
-            raise ValueError(f"cannot read {path0 if g0 is None else path1}")
-        kp0, d0 = self.sift.detectAndCompute(g0, None)
-        kp1, d1 = self.sift.detectAndCompute(g1, None)
-        if d0 is None or d1 is None or len(kp0) < 2 or len(kp1) < 2:
+        (xy0, d0), (xy1, d1) = self.features_of(path0), self.features_of(path1)
+        if d0 is None or d1 is None or len(xy0) < 2 or len(xy1) < 2:
             return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
         knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2)
         good = [
@@ -63,8 +87,8 @@ class SIFTMatcher:
         ]
         good.sort(key=lambda x: x[1].distance)  # most confident = smallest descriptor distance
         good = good[: self.max_matches]
-        k0 = np.array([kp0[m.queryIdx].pt for _, m in good], np.float32).reshape(-1, 2)
-        k1 = np.array([kp1[m.trainIdx].pt for _, m in good], np.float32).reshape(-1, 2)
+        k0 = xy0[[m.queryIdx for _, m in good]].reshape(-1, 2)
+        k1 = xy1[[m.trainIdx for _, m in good]].reshape(-1, 2)
         return k0, k1, np.array([1 - r for r, _ in good], np.float32)
 
 
