@@ -15,9 +15,11 @@ order of a few float32 reductions changes (the parity tests hold).
 * Fast compiles, `ADAMATCHER_JAX_FAST_COMPILE=1` (CPU, off by default): also LLVM's optimisation
   level 0 and no XLA:CPU fusion emitters (which build an MLIR pipeline per fused kernel), for
   programs compiled once and run a few times -- notebooks, tests, short experiments. On one core
-  of a 2-core AMD EPYC (2026-12-24), the tiny preset's training step at 256 px: compile 54 -> 17 s
-  of CPU time, the step 1.2 -> 3.0 s (docs/PERFORMANCE.md). IEEE float semantics either way (no
-  fast math); results agree to float32 rounding, not bit for bit.
+  of a 2-core AMD EPYC (2026-12-24, `benchmarks/investigations/xla_options/fast_compile.py`): the
+  tiny preset's training step at 256 px compiles in 17.7 s instead of 80.8 s and runs in 2.93 s
+  instead of 0.90 s; the bundled model's forward pass at 480x640 compiles in 5.7 s instead of
+  13.5 s and runs in 1.91 s instead of 0.65 s. IEEE float semantics either way (no fast math);
+  results agree to float32 rounding, not bit for bit.
 * `jit(fn, **kw)`: `jax.jit` with those options for the default backend. `Matcher`, the
   training step and the evaluation use it; pass the same options when you jit
   `adamatcher_jax.functional(...)`'s `apply` yourself:
