@@ -1,5 +1,6 @@
 """Ground truth and loss against the official supervision fixtures (shared/reference/supervision)."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -28,7 +29,10 @@ def ours(z):
         )
         for i in (0, 1)
     ]
-    return depth_ground_truth(hw0, hw1, *views, z["input.T_0to1"][0], z["input.T_1to0"][0], padding="official")
+    # jitted, as the training step computes it (and one program per size instead of ~2000 eager
+    # operations: 39 -> 9 s for the five cases, the same results)
+    gt = jax.jit(depth_ground_truth, static_argnums=(0, 1), static_argnames="padding")
+    return gt(hw0, hw1, *views, z["input.T_0to1"][0], z["input.T_1to0"][0], padding="official")
 
 
 @pytest.fixture(scope="module")
