@@ -67,23 +67,32 @@ def _supported(options: tuple) -> bool:
     return True
 
 
-def compiler_options(platform: str | None = None) -> dict:
-    """Compile options for a jitted function of this library on `platform` (default backend)."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    want = {}
-    if not opted_out() and OPTION not in flags:
-        want.update(CPU_OPTIONS)
-    if fast_compile():
-        want.update({k: v for k, v in FAST_COMPILE_OPTIONS.items() if k not in flags})
-    if not want:
-        return {}
+def _cpu(platform: str | None) -> bool:
     if platform is None:
         import jax
 
         platform = jax.default_backend()
-    if platform != "cpu":
+    return platform == "cpu"
+
+
+def fast_compile_options(platform: str | None = None) -> dict:
+    """The fast-compile part of `compiler_options` alone: `FAST_COMPILE_OPTIONS` where
+    `ADAMATCHER_JAX_FAST_COMPILE` asks for them, on the CPU, less any that `XLA_FLAGS` sets or
+    the installed XLA does not know."""
+    if not fast_compile() or not _cpu(platform):
         return {}
-    return {k: v for k, v in want.items() if _supported(((k, v),))}
+    flags = os.environ.get("XLA_FLAGS", "")
+    return {k: v for k, v in FAST_COMPILE_OPTIONS.items() if k not in flags and _supported(((k, v),))}
+
+
+def compiler_options(platform: str | None = None) -> dict:
+    """Compile options for a jitted function of this library on `platform` (default backend)."""
+    if not _cpu(platform):
+        return {}
+    opts = {}
+    if not opted_out() and OPTION not in os.environ.get("XLA_FLAGS", "") and _supported(tuple(CPU_OPTIONS.items())):
+        opts.update(CPU_OPTIONS)
+    return opts | fast_compile_options(platform)
 
 
 def jit(fn, *, platform: str | None = None, **kw):

@@ -13,8 +13,8 @@ FUSION_EMITTERS_ENV = "ADAMATCHER_TEST_FUSION_EMITTERS_FLAG"  # "1"/"0": the pro
 
 def _fusion_emitters_flag() -> str:
     """`--xla_cpu_use_fusion_emitters=false` where the installed XLA knows it (an unknown XLA flag
-    aborts the process; probed once). For the processes of `jax.pmap`, which takes no compile
-    options: the library's jitted functions get it from `ADAMATCHER_JAX_FAST_COMPILE` (below)."""
+    aborts the process; probed once), for the multi-device processes (`xla_flags`); the library's
+    jitted functions get it from `ADAMATCHER_JAX_FAST_COMPILE` (below) in every process."""
     if FUSION_EMITTERS_ENV not in os.environ:
         flag = "--xla_cpu_use_fusion_emitters=false"
         probe = subprocess.run(
@@ -27,9 +27,8 @@ def _fusion_emitters_flag() -> str:
     return " --xla_cpu_use_fusion_emitters=false" if os.environ[FUSION_EMITTERS_ENV] == "1" else ""
 
 
-def xla_flags(devices: int = 1, *, pmap: bool = False) -> str:
-    """The XLA flags of the tests (and of the processes they start) with `devices` host devices;
-    pmap: for a process that runs `jax.pmap` (`_fusion_emitters_flag`).
+def xla_flags(devices: int = 1) -> str:
+    """The XLA flags of the tests (and of the processes they start) with `devices` host devices.
 
     LLVM's backend optimisation level 0: the suite is compile bound (each test compiles a model or
     a training step and runs it a few times), and at level 0 XLA CPU compiles ~2x faster but runs
@@ -38,9 +37,13 @@ def xla_flags(devices: int = 1, *, pmap: bool = False) -> str:
     from a cold cache, default -> level 0: test_one_to_one + test_parity 324 -> 238 s,
     test_transforms + test_bf16 + test_cli 622 -> 450 s (level 1: 302 s for the first two). No
     fast-math setting: float semantics stay IEEE, so every tolerance and bit-identity test applies;
-    users' programs (the default level) are the ones the benchmarks time."""
+    users' programs (the default level) are the ones the benchmarks time.
+
+    Processes with several devices (the data-parallel runs, one of them a `jax.pmap`, which takes
+    no compile options) also compile their eager operations without fusion emitters
+    (`_fusion_emitters_flag`): the same flags for all of them, so they share compiled programs."""
     flags = f"--xla_force_host_platform_device_count={devices} --xla_backend_optimization_level=0"
-    return flags + (_fusion_emitters_flag() if pmap else "")
+    return flags + (_fusion_emitters_flag() if devices > 1 else "")
 
 
 os.environ.setdefault("XLA_FLAGS", xla_flags(1))

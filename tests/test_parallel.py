@@ -16,7 +16,7 @@ import pytest
 
 from .conftest import DATA, REPO, primitives, require, xla_flags
 
-TWO_DEVICES = xla_flags(2, pmap=True)  # one of the steps compared is a jax.pmap
+TWO_DEVICES = xla_flags(2)
 
 COMMON = """
 # the step train.py compiles for configs/tiny_smoke.json with a global batch of 2 pairs (same

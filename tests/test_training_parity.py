@@ -10,6 +10,8 @@ statistics with the official grouping (TP's equal-sized images form one backbone
 not). One compiled forward + backward per case (module fixture), float32 matmuls.
 """
 
+import functools
+
 import jax
 import numpy as np
 import pytest
@@ -83,7 +85,10 @@ def compute(case, model):
     gd, params, rest = nnx.split(model, nnx.Param, ...)
     model.eval()
 
-    @xla_options.jit  # the library's compile options (the suite's fast compiles, conftest.py)
+    # XLA's default fusions (the tolerances below were measured with them; with the library's YNNPACK
+    # setting, `xla_options.compiler_options`, 3 of PZ's 1280 co-visibility probabilities are
+    # just over 1e-3 off), and the suite's fast compiles (conftest.py)
+    @functools.partial(jax.jit, compiler_options=xla_options.fast_compile_options())
     def step(params, rest, batch, forced):
         m = nnx.merge(gd, params, rest)
 

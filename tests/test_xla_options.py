@@ -36,7 +36,10 @@ def test_fast_compile_adds_its_options_on_cpu_only(monkeypatch):
     for off in ("", "0", "no"):
         monkeypatch.setenv(xla_options.FAST_COMPILE, off)
         assert xla_options.compiler_options("cpu") == {xla_options.OPTION: ""}
+        assert xla_options.fast_compile_options("cpu") == {}
     monkeypatch.setenv(xla_options.FAST_COMPILE, "1")
+    assert xla_options.fast_compile_options("cpu") == xla_options.FAST_COMPILE_OPTIONS
+    assert xla_options.fast_compile_options("gpu") == {}
     opts = xla_options.compiler_options("cpu")
     assert opts == {xla_options.OPTION: "", **xla_options.FAST_COMPILE_OPTIONS}, opts  # this JAX knows both
     assert xla_options.compiler_options("gpu") == {}
