@@ -118,7 +118,9 @@ def test_overlap_is_the_mean_over_valid_cells_and_a_loftr_model_is_refused(tiny_
     cm = CollectionMatcher(tiny_model, lambda n: io.prepare(imgs[n], 96, square=True), compilation_cache=False)
     maps = {}
     pairs = [("a", "b"), ("a", "c"), ("b", "c")]
-    ov = cm.overlap(pairs, batch=2, maps=maps)  # one full batch and one padded batch
+    logs = []
+    ov = cm.overlap(pairs, batch=2, maps=maps, log=logs.append)  # one full batch and one padded batch
+    assert logs == ["compiling the co-visibility screen for 96x96 + 96x96 pairs, batches of 2 ..."]  # one program
     assert set(ov) == set(pairs) and cm.stats.screened == 3 and cm.stats.backbone_runs == 3
     for a, b in pairs:
         pa, pb = cm._prep(a), cm._prep(b)

@@ -156,8 +156,8 @@ class CollectionMatcher:
             key = ("overlap", tuple(a.shape for a in args), dev)
             if key not in self._compiled:
                 if log:
-                    h, w = p0[0].image.shape[:2]
-                    log(f"compiling the co-visibility screen for {h}x{w} pairs, batches of {batch} ...")
+                    (h0, w0), (h1, w1) = p0[0].image.shape[:2], p1[0].image.shape[:2]
+                    log(f"compiling the co-visibility screen for {h0}x{w0} + {h1}x{w1} pairs, batches of {batch} ...")
                 t = time.perf_counter()
                 self._compiled[key] = self._covisible.lower(self._vars_on[dev], *args).compile()
                 self.stats.compile_seconds += time.perf_counter() - t
