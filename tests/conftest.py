@@ -49,8 +49,9 @@ def xla_flags(devices: int = 1) -> str:
 os.environ.setdefault("XLA_FLAGS", xla_flags(1))
 # The library's fast compiles (`adamatcher_jax.xla_options`: no XLA:CPU fusion emitters) for its
 # jitted programs: tiny training step at 256 px on one core of the 2-core CI machine, compile
-# 39.0 -> 17.3 s, the step 2.25 -> 3.05 s (the tests run each program a few times); full suite
-# 28.4 -> 24.5 min in pytest with the flag on every compile. Eager operations keep XLA's default
+# 39.0 -> 17.3 s, the step 2.25 -> 3.05 s (the tests run each program a few times); fresh-clone
+# suite 29.4 -> 22.7 min wall (2026-12-24, with a SIFT feature cache and a jitted ground-truth
+# fixture). Eager operations keep XLA's default
 # emitters: the teacher-forced parity of the fine stage runs eagerly, and its heatmap logits are
 # 8e-6 from the official ones with them (1.1e-5 without, above the 1e-5 the fixtures' README sets).
 os.environ.setdefault("ADAMATCHER_JAX_FAST_COMPILE", "1")
