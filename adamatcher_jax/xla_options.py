@@ -54,6 +54,12 @@ def fast_compile() -> bool:
     return _on(FAST_COMPILE)
 
 
+def supported(options: dict) -> bool:
+    """Whether the installed XLA knows these options (the names are those of `XLA_FLAGS` too,
+    where an unknown one aborts the process)."""
+    return _supported(tuple(sorted(options.items())))
+
+
 @functools.cache
 def _supported(options: tuple) -> bool:
     """Whether the installed XLA knows the options (it raises INVALID_ARGUMENT otherwise)."""
@@ -82,7 +88,7 @@ def fast_compile_options(platform: str | None = None) -> dict:
     if not fast_compile() or not _cpu(platform):
         return {}
     flags = os.environ.get("XLA_FLAGS", "")
-    return {k: v for k, v in FAST_COMPILE_OPTIONS.items() if k not in flags and _supported(((k, v),))}
+    return {k: v for k, v in FAST_COMPILE_OPTIONS.items() if k not in flags and supported({k: v})}
 
 
 def compiler_options(platform: str | None = None) -> dict:
@@ -90,7 +96,7 @@ def compiler_options(platform: str | None = None) -> dict:
     if not _cpu(platform):
         return {}
     opts = {}
-    if not opted_out() and OPTION not in os.environ.get("XLA_FLAGS", "") and _supported(tuple(CPU_OPTIONS.items())):
+    if not opted_out() and OPTION not in os.environ.get("XLA_FLAGS", "") and supported(CPU_OPTIONS):
         opts.update(CPU_OPTIONS)
     return opts | fast_compile_options(platform)
 

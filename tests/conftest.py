@@ -1,30 +1,19 @@
 import os
 import shutil
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-FUSION_EMITTERS_ENV = "ADAMATCHER_TEST_FUSION_EMITTERS_FLAG"  # "1"/"0": the probe's answer, inherited
-
 
 def _fusion_emitters_flag() -> str:
     """`--xla_cpu_use_fusion_emitters=false` where the installed XLA knows it (an unknown XLA flag
-    aborts the process; probed once), for the multi-device processes (`xla_flags`); the library's
-    jitted functions get it from `ADAMATCHER_JAX_FAST_COMPILE` (below) in every process."""
-    if FUSION_EMITTERS_ENV not in os.environ:
-        flag = "--xla_cpu_use_fusion_emitters=false"
-        probe = subprocess.run(
-            [sys.executable, "-c", "import jax; jax.jit(lambda x: x + 1)(1.0).block_until_ready()"],
-            env=dict(os.environ, XLA_FLAGS=flag, JAX_PLATFORMS="cpu"),
-            capture_output=True,
-            timeout=120,
-        )
-        os.environ[FUSION_EMITTERS_ENV] = "1" if probe.returncode == 0 else "0"
-    return " --xla_cpu_use_fusion_emitters=false" if os.environ[FUSION_EMITTERS_ENV] == "1" else ""
+    aborts the process), for the multi-device processes (`xla_flags`); the library's jitted
+    functions get it from `ADAMATCHER_JAX_FAST_COMPILE` (below) in every process."""
+    from adamatcher_jax import xla_options
+
+    return " --xla_cpu_use_fusion_emitters=false" if xla_options.supported({"xla_cpu_use_fusion_emitters": False}) else ""
 
 
 def xla_flags(devices: int = 1) -> str:
