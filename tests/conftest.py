@@ -101,6 +101,46 @@ def require(path: Path):
     return path
 
 
+TIME_LOG_ENV = "ADAMATCHER_TEST_TIME_LOG"  # =FILE: where each test's time goes (CONTRIBUTING.md)
+_jax_time: dict = {}
+
+
+def _jax_event(event, seconds, **kw):
+    kind = event.rsplit("/", 1)[-1].replace("_duration", "")
+    name = kw.get("fun_name", "?")
+    entry = _jax_time.setdefault(kind, {}).setdefault(name, [0, 0.0])
+    entry[0] += 1
+    entry[1] += seconds
+
+
+def pytest_configure(config):
+    if os.environ.get(TIME_LOG_ENV):
+        import jax
+
+        jax.monitoring.register_event_duration_secs_listener(_jax_event)
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """With ADAMATCHER_TEST_TIME_LOG=FILE, append one JSON line per test: its wall time and, per
+    JAX event (tracing, lowering, XLA compilation or cache retrieval), the count and seconds of each
+    function (this process only: the time of the subprocesses a test starts is the rest)."""
+    path = os.environ.get(TIME_LOG_ENV)
+    if not path:
+        return (yield)
+    import json
+    import time
+
+    _jax_time.clear()
+    start = time.perf_counter()
+    try:
+        return (yield)
+    finally:
+        line = {"test": item.nodeid, "wall": round(time.perf_counter() - start, 3), "jax": _jax_time}
+        with open(path, "a") as f:
+            f.write(json.dumps(line) + "\n")
+
+
 def pytest_unconfigure(config):
     if _OWN_CACHE and not hasattr(config, "workerinput"):  # the process that made the folder removes it
         shutil.rmtree(os.environ[CACHE_ENV], ignore_errors=True)
