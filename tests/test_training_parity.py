@@ -87,7 +87,9 @@ def compute(case, model):
 
     # XLA's default fusions (the tolerances below were measured with them; with the library's YNNPACK
     # setting, `xla_options.compiler_options`, 3 of PZ's 1280 co-visibility probabilities are
-    # just over 1e-3 off), and the suite's fast compiles (conftest.py)
+    # just over 1e-3 off), and the suite's fast compiles (conftest.py). Measured on 2 cores: pinned
+    # to one core the same program rounds differently and PZ misses these tolerances the same way
+    # (docs/TRAINING.md, "Training fidelity")
     @functools.partial(jax.jit, compiler_options=xla_options.fast_compile_options())
     def step(params, rest, batch, forced):
         m = nnx.merge(gd, params, rest)
