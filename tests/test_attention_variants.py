@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from adamatcher_jax import xla_options
 from adamatcher_jax.nn.attention import full_attention
 from adamatcher_jax.nn.quadtree import quadtree_attention
 
@@ -21,6 +22,17 @@ jax.config.update("jax_default_matmul_precision", "highest")
 def _rand(seed, *shapes):
     keys = jax.random.split(jax.random.PRNGKey(seed), len(shapes))
     return [jax.random.normal(k, s, jnp.float32) for k, s in zip(keys, shapes, strict=True)]
+
+
+def _value_and_vjp(fn, args, cot):
+    """`fn(*args)` and its vjp at `cot`, as one compiled program (eagerly, each of the 80-400
+    operations of an attention's forward and backward pass compiles on its own)."""
+
+    def both(*a):
+        out, vjp = jax.vjp(fn, *a)
+        return out, vjp(cot)
+
+    return xla_options.jit(both)(*args)
 
 
 def _softmax_rows(s, valid):
@@ -46,11 +58,11 @@ def test_full_attention_is_masked_softmax_attention(lead):
     q, k, v, cot = _rand(1, (*lead, 12, 2, 8), (*lead, 20, 2, 8), (*lead, 20, 2, 8), (*lead, 12, 2, 8))
     qm = jax.random.bernoulli(jax.random.PRNGKey(2), 0.7, (*lead, 12))
     km = jax.random.bernoulli(jax.random.PRNGKey(3), 0.6, (*lead, 20)).at[..., 0].set(True)
-    got, vjp_got = jax.vjp(lambda *a: full_attention(*a, qm, km), q, k, v)
-    want, vjp_want = jax.vjp(lambda *a: _full_ref(*a, qm, km), q, k, v)
+    got, grads_got = _value_and_vjp(lambda *a: full_attention(*a, qm, km), (q, k, v), cot)
+    want, grads_want = _value_and_vjp(lambda *a: _full_ref(*a, qm, km), (q, k, v), cot)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
     assert not np.any(np.asarray(got)[~np.asarray(qm)])
-    for a, b in zip(vjp_got(cot), vjp_want(cot), strict=True):
+    for a, b in zip(grads_got, grads_want, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
@@ -134,10 +146,10 @@ def test_quadtree_with_k_covering_every_key_equals_its_dense_form(q_hw, kv_hw, t
         def want_fn(q, k, v, lw, masks=masks):
             return _dense_quadtree(q, k, v, q_hw, kv_hw, *masks, len(topk) + 1, lw)
 
-        got, vjp_got = jax.vjp(got_fn, q, k, v, lw)
-        want, vjp_want = jax.vjp(want_fn, q, k, v, lw)
+        got, grads_got = _value_and_vjp(got_fn, (q, k, v, lw), cot)
+        want, grads_want = _value_and_vjp(want_fn, (q, k, v, lw), cot)
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
-        for a, b in zip(vjp_got(cot), vjp_want(cot), strict=True):
+        for a, b in zip(grads_got, grads_want, strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
     assert not np.any(np.asarray(got)[~qm]), "a masked query gets 0"
 
@@ -175,11 +187,12 @@ def _explicit_quadtree(q, k, v, q_hw, kv_hw, topk):
 def test_quadtree_small_k_equals_explicit_selection(q_hw, kv_hw, topk):
     lq, lk = q_hw[0] * q_hw[1], kv_hw[0] * kv_hw[1]
     q, k, v = _rand(7 + lq, (lq, 2, 4), (lk, 2, 4), (lk, 2, 4))
-    got = quadtree_attention(q * 2, k * 2, v, q_hw, kv_hw, topk=topk)
+    got = xla_options.jit(lambda q, k, v: quadtree_attention(q, k, v, q_hw, kv_hw, topk=topk))(q * 2, k * 2, v)
     want = _explicit_quadtree(q * 2, k * 2, v, q_hw, kv_hw, topk)
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
     # and it is not the dense form: the selection matters at this K
-    dense = _dense_quadtree(q * 2, k * 2, v, q_hw, kv_hw, np.ones(lq, bool), np.ones(lk, bool), len(topk) + 1, jnp.zeros(len(topk) + 1))
+    ones_q, ones_k, zeros = np.ones(lq, bool), np.ones(lk, bool), jnp.zeros(len(topk) + 1)
+    dense = xla_options.jit(lambda q, k, v: _dense_quadtree(q, k, v, q_hw, kv_hw, ones_q, ones_k, len(topk) + 1, zeros))(q * 2, k * 2, v)
     assert np.max(np.abs(np.asarray(got) - np.asarray(dense))) > 1e-3
 
 
@@ -187,12 +200,13 @@ def test_quadtree_small_k_equals_explicit_selection(q_hw, kv_hw, topk):
 def test_quadtree_ignores_masked_keys_and_batches_under_vmap():
     q, k, v, k2 = _rand(11, (2, 64, 2, 4), (2, 64, 2, 4), (2, 64, 2, 4), (2, 64, 2, 4))
     km = jnp.arange(64)[None].repeat(2, 0) % 3 != 0
-    a = quadtree_attention(q, k, v, (8, 8), (8, 8), None, km, topk=(4, 6))
+    attend = xla_options.jit(lambda q, k, v, km: quadtree_attention(q, k, v, (8, 8), (8, 8), None, km, topk=(4, 6)))
+    a = attend(q, k, v, km)
     # different values (and keys) behind the masked positions change nothing
     kb = jnp.where(km[..., None, None], k, k2)
     vb = jnp.where(km[..., None, None], v, k2 * 3)
-    b = quadtree_attention(q, kb, vb, (8, 8), (8, 8), None, km, topk=(4, 6))
+    b = attend(q, kb, vb, km)
     np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
     # leading axes are the same as one call per item
-    one = quadtree_attention(q[1], k[1], v[1], (8, 8), (8, 8), None, km[1], topk=(4, 6))
+    one = attend(q[1], k[1], v[1], km[1])
     np.testing.assert_allclose(a[1], one, rtol=1e-6, atol=1e-6)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from adamatcher_jax import AdaMatcher, tiny
+from adamatcher_jax import AdaMatcher, tiny, xla_options
 from adamatcher_jax.losses import dual_softmax_loss
 from adamatcher_jax.matching import assignment, refinement
 from adamatcher_jax.supervision import homography_ground_truth, one_to_one_targets
@@ -49,7 +49,7 @@ def test_dual_softmax_loss_and_rows():
         s = assignment.coarse_scores(y0, y1, cfg.temperature)
         return dual_softmax_loss(s.p0, s.p1, gt, m, m)[0]
 
-    val, grad = jax.value_and_grad(loss)(y0)
+    val, grad = xla_options.jit(jax.value_and_grad(loss))(y0)  # one program (eagerly: ~250 compiles)
     assert np.isfinite(float(val)) and float(val) > 0
     assert np.isfinite(np.asarray(grad)).all() and float(jnp.abs(grad).max()) > 0
     # a perfect dual softmax on the positives costs (almost) nothing
@@ -59,7 +59,10 @@ def test_dual_softmax_loss_and_rows():
     # rows: direction 0, predictions are mutual nearest neighbours, padded with ground truth
     s = assignment.coarse_scores(y0, y1, cfg.temperature)
     n_rows = assignment.num_train_rows(1024, 1024)
-    r = assignment.one_to_one_training_rows(s, valid, target, m, m, jax.random.key(1), n_rows, cfg.one_to_one_threshold)
+    rows = xla_options.jit(
+        lambda s, key: assignment.one_to_one_training_rows(s, valid, target, m, m, key, n_rows, cfg.one_to_one_threshold)
+    )
+    r = rows(s, jax.random.key(1))
     assert int(r.direction) == 0 and r.query.shape == (n_rows,) and int(r.valid.sum()) == n_rows
     q, t = np.asarray(r.query), np.asarray(r.partner)
     pads = np.asarray(r.valid) & (np.asarray(valid)[q]) & (np.asarray(target)[q] == t)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from adamatcher_jax import xla_options
 from adamatcher_jax.matching import refinement as R
 from adamatcher_jax.nn.fine import FineModule, FinePair
 from adamatcher_jax.nn.layers import group_norm
@@ -66,10 +67,13 @@ def test_canvas_equals_exact_size(nw):
         h = jax.nn.relu(group_norm(h, scale, bias, 4, mask))
         return jnp.einsum("khwc,c->khw", h, w2) + b2
 
+    def expectation(canvas):  # one compiled program per canvas (eagerly: ~40 compiles each)
+        return xla_options.jit(lambda o, c: R.heatmap_expectation(head, o, c, jnp.int32(nw), canvas))(other, centre)
+
     with jax.default_matmul_precision("highest"):
-        exact = R.heatmap_expectation(head, other, centre, jnp.int32(nw), nw)
+        exact = expectation(nw)
         for canvas in sorted({nw, min(nw + 3, 25), 25}):
-            got = R.heatmap_expectation(head, other, centre, jnp.int32(nw), canvas)
+            got = expectation(canvas)
             np.testing.assert_allclose(got[0], exact[0], atol=2e-5)  # rel
             # std compared as the variance: it is sqrt(E[x^2] - E[x]^2), and for a peaked heatmap
             # (std ~0.003) the canvas's other summation order moves the difference by ~1e-6,

@@ -98,7 +98,8 @@ def test_gradients_flow_to_the_keypoints(model, images):
         r = refine_matches(model, im0, im1, k0, k1, scale_from="matches", differentiable=True)
         return jnp.sum(r.keypoints0 + r.keypoints1), r
 
-    (val, r), (g0, g1) = jax.value_and_grad(f, argnums=(0, 1), has_aux=True)(k0, k1)
+    # one compiled program (eagerly, its ~400 operations compile one by one)
+    (val, r), (g0, g1) = xla_options.jit(jax.value_and_grad(f, argnums=(0, 1), has_aux=True))(k0, k1)
     assert bool(r.valid.all()) and np.isfinite(float(val))
     g0, g1 = np.asarray(g0), np.asarray(g1)
     assert np.isfinite(g0).all() and np.isfinite(g1).all()
