@@ -113,11 +113,22 @@ def _jax_event(event, seconds, **kw):
     entry[1] += seconds
 
 
-def pytest_configure(config):
-    if os.environ.get(TIME_LOG_ENV):
+def listen_to_jax():
+    """Register `_jax_event` for JAX's duration events, once per process."""
+    global _listening
+    if not _listening:
         import jax
 
         jax.monitoring.register_event_duration_secs_listener(_jax_event)
+        _listening = True
+
+
+_listening = False
+
+
+def pytest_configure(config):
+    if os.environ.get(TIME_LOG_ENV):
+        listen_to_jax()
 
 
 @pytest.hookimpl(wrapper=True)

@@ -1,5 +1,7 @@
 """The static-shape refinement: exact nW, canvas formulation equals the exact-size computation."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -67,6 +69,7 @@ def test_canvas_equals_exact_size(nw):
         h = jax.nn.relu(group_norm(h, scale, bias, 4, mask))
         return jnp.einsum("khwc,c->khw", h, w2) + b2
 
+    @functools.cache
     def expectation(canvas):  # one compiled program per canvas (eagerly: ~40 compiles each)
         return xla_options.jit(lambda o, c: R.heatmap_expectation(head, o, c, jnp.int32(nw), canvas))(other, centre)
 

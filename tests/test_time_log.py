@@ -25,12 +25,15 @@ def _drive(item):
 def test_each_test_gets_a_line_with_its_jax_events(tmp_path, monkeypatch):
     log = tmp_path / "times.jsonl"
     monkeypatch.setenv(conftest.TIME_LOG_ENV, str(log))
-    jax.monitoring.register_event_duration_secs_listener(conftest._jax_event)
+    ours = not conftest._listening  # already listening when the suite itself runs with the log
+    conftest.listen_to_jax()
     try:
         for name in ("a", "b"):
             assert _drive(types.SimpleNamespace(nodeid=f"tests/x.py::{name}")) is True  # the result passes through
     finally:
-        jax.monitoring.unregister_event_duration_listener(conftest._jax_event)
+        if ours:
+            jax.monitoring.unregister_event_duration_listener(conftest._jax_event)
+            conftest._listening = False
     lines = [json.loads(x) for x in log.read_text().splitlines()]
     assert [x["test"] for x in lines] == ["tests/x.py::a", "tests/x.py::b"]
     for x in lines:
