@@ -101,7 +101,7 @@ def test_a_photo_that_goes_bad_during_the_run_is_replaced_deterministically(phot
 def test_a_truncated_checkpoint_falls_back_to_the_newest_intact_one(photos, straight, tmp_path):
     run = tmp_path / "run"
     cfg = cfg_for(photos)
-    train(cfg, run, progress=False, log=lambda *a: None)
+    shutil.copytree(straight, run)  # the uninterrupted run's folder: checkpoints 2 and 4
     assert Checkpointer(run / "checkpoints").all_steps() == [2, 4]
     big = max((f for f in (run / "checkpoints" / "4").rglob("*") if f.is_file()), key=lambda f: f.stat().st_size)
     big.write_bytes(big.read_bytes()[:100])

@@ -1,8 +1,8 @@
 """Data parallelism: the sharded steps (shard_map, pmap) equal the single-device step, with one
 collective per dtype for the averages. (The training runs: tests/test_parallel_runs.py.)
 
-Each step check runs in a fresh process with 2 virtual CPU devices (global batch of 2 pairs, tiny
-preset); compiled steps are shared between them through the persistent compilation cache.
+The step checks share one fresh process with 2 virtual CPU devices (global batch of 2 pairs, tiny
+preset): the single-device step, then the shard_map and the pmap steps on the same state and batch.
 """
 
 import json
@@ -58,18 +58,17 @@ def stats(s):
 
 
 def compare(name, new, m, lead=False):
-    # `new`: the sharded step's state; against the single-device reference
-    ref = np.load({reference!r})
-    g1 = [ref[f"g{{i}}"] for i in range(int(ref["n_g"]))]
-    r1 = [ref[f"r{{i}}"] for i in range(int(ref["n_r"]))]
+    # `new`: the sharded step's state; against the single-device reference (`single`, `m1`)
+    g1, r1 = first_moment(single), stats(single)
     new = jax.device_get(new)
     pick = (lambda x: np.asarray(x)[0]) if lead else np.asarray
     g = [pick(x) for x in first_moment(new)]
     r = [pick(x).astype(np.float64) for x in jax.tree.leaves(new.rest) if pick(x).dtype.kind == "f"]
     assert len(g) == len(g1) and len(r) == len(r1)
     print(json.dumps({{
-        "loss": [float(ref["loss"]), float(np.asarray(m["loss"]).reshape(-1)[0])],
-        "grad_norm": [float(ref["grad_norm"]), float(np.asarray(m["grad_norm"]).reshape(-1)[0])],
+        "name": name,
+        "loss": [float(m1["loss"]), float(np.asarray(m["loss"]).reshape(-1)[0])],
+        "grad_norm": [float(m1["grad_norm"]), float(np.asarray(m["grad_norm"]).reshape(-1)[0])],
         "grad_rel_diff": max(float(np.max(np.abs(a - b))) for a, b in zip(g1, g)) / max(float(np.max(np.abs(a))) for a in g1),
         "stats_abs_diff": max(float(np.max(np.abs(a - b))) for a, b in zip(r1, r)),
     }}))
@@ -77,11 +76,7 @@ def compare(name, new, m, lead=False):
 
 REFERENCE = """
 single, m1 = compiled_step(gd, tx, None, **kw)(jax.device_put(host), batch, key)  # one device
-single = jax.device_get(single)
-g1, r1 = first_moment(single), stats(single)
-np.savez({reference!r}, loss=m1["loss"], grad_norm=m1["grad_norm"], n_g=len(g1), n_r=len(r1),
-         **{{f"g{{i}}": x for i, x in enumerate(g1)}}, **{{f"r{{i}}": x for i, x in enumerate(r1)}})
-print("{{}}")
+single, m1 = jax.device_get(single), jax.device_get(m1)
 """
 
 SHARD_MAP = """
@@ -95,25 +90,21 @@ compare("pmap", new, m, lead=True)
 """
 
 
-def _run(body, folder, reference):
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    """The single-device step on the global batch, then the shard_map and pmap steps compared with
+    it, in one process (one start, one model initialisation): {"shard_map": ..., "pmap": ...}."""
+    folder = tmp_path_factory.mktemp("parallel")
     script = folder / "parallel.py"
     images, config = str(require(DATA / "natural")), str(REPO / "configs" / "tiny_smoke.json")
     overrides = [f'data.images=["{images}"]', "train.batch_size=2"]  # as tests/test_parallel_runs.py
-    common = COMMON.format(repo=str(REPO), images=images, config=config, overrides=overrides, reference=str(reference))
-    script.write_text(common + textwrap.dedent(body).format(reference=str(reference)))
+    common = COMMON.format(repo=str(REPO), images=images, config=config, overrides=overrides)
+    script.write_text(common + "".join(textwrap.dedent(body) for body in (REFERENCE, SHARD_MAP, PMAP)))
     env = dict(os.environ, XLA_FLAGS=TWO_DEVICES)
     p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env)
     assert p.returncode == 0, p.stderr[-3000:]
-    return json.loads(p.stdout.strip().splitlines()[-1])
-
-
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    """The single-device step on the global batch (its state saved for the sharded steps to compare
-    with): one compile shared by both checks."""
-    folder = tmp_path_factory.mktemp("single_device")
-    _run(REFERENCE, folder, folder / "reference.npz")
-    return folder / "reference.npz"
+    out = [json.loads(line) for line in p.stdout.splitlines() if line.startswith("{")]
+    return {r.pop("name"): r for r in out}
 
 
 def _check(r):
@@ -132,16 +123,16 @@ def _check(r):
 
 
 @pytest.mark.slow
-def test_shard_map_step_equals_single_device(reference, tmp_path):
+def test_shard_map_step_equals_single_device(results):
     """The `axis_name` step (gradients, metrics and BatchNorm statistics averaged over the axis;
     per-pair random draws by global pair index) under shard_map ..."""
-    _check(_run(SHARD_MAP, tmp_path, reference))
+    _check(results["shard_map"])
 
 
 @pytest.mark.slow
-def test_pmap_step_equals_single_device(reference, tmp_path):
+def test_pmap_step_equals_single_device(results):
     """... and under jax.pmap."""
-    _check(_run(PMAP, tmp_path, reference))
+    _check(results["pmap"])
 
 
 def test_packed_pmean_is_the_per_leaf_mean_in_one_collective_per_dtype():
