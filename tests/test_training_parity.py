@@ -229,26 +229,34 @@ def test_parameter_gradients_equal_official(run):
     that pass the co-visibility branch (backbone trunk, stages 1-2, query decoder) are ill
     conditioned: perturbing the input image by 1e-8 (about a float32 rounding step) moves our PZ
     gradient norms by up to 1.7e-3 and the total by 1.6e-3, by 1e-6 (a 4000th of a grey level) up
-    to 3.9e-2 and 1.9 %; every operation of ours rounds differently from torch's. Ours differ from the official ones by
-    at most 7.1e-3 (PZ, decoder), the total by 6.3e-3 (PZ) and 6.0e-3 (TP), 5e-5 (PZs). Tolerances:
-    1e-2 relative for those, 3e-3 for the parameters downstream of the branch (`DOWNSTREAM`,
-    measured <= 2e-3, TP), the total within 1e-2. A norm below 1e-6 of the total (the decoder's
-    first self-attention, whose single query token makes it a constant; the heatmap bias a softmax
-    ignores) is rounding noise in both codes: within 1e-6 of the total, absolute. A gradient path
-    the official graph does not have, or one it has and we stop, moves whole groups beyond these:
-    a stop-gradient on the CAS head's attention (tried) fails PZs with backbone norms 1-6 % off."""
+    to 3.9e-2 and 1.9 %; every operation of ours rounds differently from torch's, and the CPU's
+    kernels round differently again. Measured, ours against the official ones (worst parameter /
+    RMS over the branch / total): on an AMD EPYC Zen 3 (AVX2) PZ 7.1e-3 (decoder) / - / 6.3e-3,
+    PZs - / - / 5e-5, TP - / - / 6.0e-3; on an AMD EPYC Zen 5 (AVX-512, 2026-12-24) PZ 8.8e-4 /
+    6.9e-4 / 7.0e-4, PZs 1.03e-2 (`layers2.0.q_proj`) / 3.3e-3 / 1.6e-3, TP 6.0e-3 / 4.4e-3 /
+    5.0e-3. Tolerances: 2e-2 relative per parameter of the branch and 1e-2 for their RMS, 3e-3 for
+    the parameters downstream of it (`DOWNSTREAM`, measured <= 2.3e-4 on both), the total within
+    1e-2. A norm below 1e-6 of the total (the decoder's first self-attention, whose single query
+    token makes it a constant; the heatmap bias a softmax ignores) is rounding noise in both codes:
+    within 1e-6 of the total, absolute. A gradient path the official graph does not have, or one it
+    has and we stop, moves whole groups beyond these: a stop-gradient on the CAS head's attention
+    (tried, Zen 5) puts the branch's RMS at 0.97 / 0.26 / 0.60 and its median at 0.96 / 3.0e-2 /
+    0.46 (PZ / PZs / TP), with `layers2.0.q_proj` and `k_proj` 100 % off in all three."""
     lz = run["lz"]
     ours = {torch_key(path): float(np.linalg.norm(np.asarray(v.get_value(), np.float64))) for path, v in nnx.to_flat_state(run["grads"])}
     names, norms = list(lz["grad.param_names"]), lz["grad.param_norms"]
     assert len(names) == 199 and set(names) == set(ours), sorted(set(names) ^ set(ours))[:10]
     total = float(lz["grad.total_norm"])
-    bad = []
+    bad, branch = [], []
     for name, ref in zip(names, norms):
-        rel = 3e-3 if name.startswith(DOWNSTREAM) else 1e-2
+        rel = 3e-3 if name.startswith(DOWNSTREAM) else 2e-2
         tol = 1e-6 * total if ref < 1e-6 * total else rel * ref
         if abs(ours[name] - ref) > tol:
             bad.append(f"{name}: ours {ours[name]:.6g} official {ref:.6g} ({(ours[name] - ref) / ref:+.2e})")
+        if ref >= 1e-6 * total and not name.startswith(DOWNSTREAM):
+            branch.append((ours[name] - ref) / ref)
     assert not bad, "\n".join(bad[:30])
+    assert len(branch) > 100 and float(np.sqrt(np.mean(np.square(branch)))) <= 1e-2, np.sqrt(np.mean(np.square(branch)))
     np.testing.assert_allclose(np.sqrt(sum(v * v for v in ours.values())), total, rtol=1e-2)
 
 
@@ -270,7 +278,10 @@ def test_gradients_at_the_loss_inputs_equal_official(run):
     cells whose cas differs by up to 9e-4 carry gradients 1.4 % apart). dL/dP: the positives'
     values within 2e-3, the norm within 5e-2 -- it is dominated by the few negatives just below the
     clamp at 1 - 1e-6, where the gradient is ~1 / (1 - P) ~ 1e6 and float32 noise in P decides
-    which side of the clamp an entry falls (TP: 2.1 %; PZ / PZs: 3e-4)."""
+    which side of the clamp an entry falls (TP: 2.1 %; PZ / PZs: 3e-4). The first four rows entry by
+    entry within 1e-3 of their largest plus 2e-2 relative: on an AMD EPYC Zen 5 one of PZ's 4032
+    entries is 0.9 % from the official one (0.04320 against 0.04358; the rest within 1e-3 of the
+    largest), as the cas gradients above move with float32 noise in the scores."""
     lz = run["lz"]
     g_cas0, g_cas1, g_p0, g_p1, g_rel = (np.asarray(x) for x in run["aux"]["input_grads"])
     assert _rel(g_cas0, lz["grad.cas_score0"][0]) <= 2e-2 and _rel(g_cas1, lz["grad.cas_score1"][0]) <= 2e-2
@@ -279,7 +290,7 @@ def test_gradients_at_the_loss_inputs_equal_official(run):
     key = f"grad.mask{m_dir}_scores"
     np.testing.assert_allclose(np.linalg.norm(g_p.astype(np.float64)), float(lz[key + "@norm"]), rtol=5e-2)
     rows = lz[key + "@rows0_3"]
-    np.testing.assert_allclose(g_p[:4], rows, atol=1e-3 * max(np.abs(rows).max(), np.abs(g_p[:4]).max(), 1e-12), rtol=0)
+    np.testing.assert_allclose(g_p[:4], rows, atol=1e-3 * max(np.abs(rows).max(), np.abs(g_p[:4]).max(), 1e-12), rtol=2e-2)
     idx = lz[key + "@pos_idx"]
     np.testing.assert_allclose(g_p[idx[:, 0], idx[:, 1]], lz[key + "@pos_val"], rtol=2e-3, atol=1e-9)
     d = int(lz["coarse.fine_direction"])
