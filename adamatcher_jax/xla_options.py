@@ -20,6 +20,8 @@ order of a few float32 reductions changes (the parity tests hold).
   instead of 0.90 s; the bundled model's forward pass at 480x640 compiles in 5.7 s instead of
   13.5 s and runs in 1.91 s instead of 0.65 s. IEEE float semantics either way (no fast math);
   results agree to float32 rounding, not bit for bit.
+* `unoptimised_codegen(platform)`: whether the programs compile at LLVM level 0 (fast compiles or
+  `XLA_FLAGS`), for code whose fastest form depends on it.
 * `jit(fn, **kw)`: `jax.jit` with those options for the default backend. `Matcher`, the
   training step and the evaluation use it; pass the same options when you jit
   `adamatcher_jax.functional(...)`'s `apply` yourself:
@@ -33,6 +35,7 @@ from __future__ import annotations
 
 import functools
 import os
+import re
 
 OPTION = "xla_cpu_experimental_ynn_fusion_type"
 OPT_OUT = "ADAMATCHER_JAX_YNN_FUSIONS"
@@ -89,6 +92,17 @@ def fast_compile_options(platform: str | None = None) -> dict:
         return {}
     flags = os.environ.get("XLA_FLAGS", "")
     return {k: v for k, v in FAST_COMPILE_OPTIONS.items() if k not in flags and supported({k: v})}
+
+
+def unoptimised_codegen(platform: str | None = None) -> bool:
+    """Whether the library's programs on `platform` (default backend) are compiled at LLVM's
+    optimisation level 0: on the CPU, with `--xla_backend_optimization_level=0` in `XLA_FLAGS`, or
+    with fast compiles (`ADAMATCHER_JAX_FAST_COMPILE`) unless `XLA_FLAGS` sets another level. Code
+    chosen by its speed asks this at trace time (`adamatcher_jax.nn.layers.same_conv`)."""
+    if not _cpu(platform):
+        return False
+    level = re.findall(r"--xla_backend_optimization_level=(\d+)", os.environ.get("XLA_FLAGS", ""))
+    return int(level[-1]) == 0 if level else fast_compile()
 
 
 def compiler_options(platform: str | None = None) -> dict:

@@ -175,16 +175,23 @@ def test_strided_conv_forward_is_the_convolution_and_its_weight_gradient_matches
     assert conv(3, 8, k, 2, rngs=nnx.Rngs(0)).conv_general_dilated is strided_conv
 
 
+@pytest.mark.parametrize("xla_weight_grad", [False, True], ids=["taps", "xla"])
 @pytest.mark.parametrize("k,shape", [(3, (3, 9, 7, 5)), (3, (1, 1, 1, 4)), (5, (2, 8, 11, 3))])
-def test_same_conv_forward_is_the_convolution_and_its_weight_gradient_matches(k, shape):
+def test_same_conv_forward_is_the_convolution_and_its_weight_gradient_matches(k, shape, xla_weight_grad, monkeypatch):
     """Stride-1 k x k convolutions (`layers.same_conv`, the 3x3 convolutions of the backbone, FPN,
     CAS head and fine heatmap): forward and input gradient bitwise XLA's; the weight gradient from
-    the k^2 tap matmuls equals autodiff's to float32 rounding, on grids smaller than the kernel and
-    odd sizes; other paddings are passed through."""
+    the k^2 tap matmuls (or XLA's own, the choice at LLVM level 0) equals autodiff's to float32
+    rounding, on grids smaller than the kernel and odd sizes; other paddings are passed through."""
     from flax import nnx
     from jax import lax
 
+    from adamatcher_jax.nn import layers
     from adamatcher_jax.nn.layers import conv, same_conv
+
+    monkeypatch.setattr(layers, "_xla_weight_grad", lambda: xla_weight_grad)
+    calls = []
+    taps = layers._taps_weight_grad
+    monkeypatch.setattr(layers, "_taps_weight_grad", lambda *a: calls.append(1) or taps(*a))
 
     rng = np.random.default_rng(k + shape[0])
     x = jnp.asarray(rng.normal(size=shape), jnp.float32)
@@ -203,6 +210,7 @@ def test_same_conv_forward_is_the_convolution_and_its_weight_gradient_matches(k,
     np.testing.assert_array_equal(gx, rx)
     assert float(jnp.abs(rw).max()) > 0
     np.testing.assert_allclose(gw, rw, rtol=0, atol=1e-5 * float(jnp.abs(rw).max()))
+    assert bool(calls) != xla_weight_grad  # the path under test is the one taken
     other = ((1, 1), ((p, p + 1), (p, p)))
     np.testing.assert_array_equal(
         same_conv(x, w, *other, dimension_numbers=dn), lax.conv_general_dilated(x, w, *other, dimension_numbers=dn)

@@ -118,3 +118,20 @@ def test_training_step_and_validation_jit_through_the_options(model, monkeypatch
     monkeypatch.setattr(xla_options, "jit", stop)
     with pytest.raises(Stop):
         loop.validate(gd, state, [])
+
+
+def test_unoptimised_codegen_follows_fast_compiles_and_the_flags(monkeypatch):
+    """LLVM level 0 where fast compiles ask for it or `XLA_FLAGS` sets it (the flag wins over fast
+    compiles), on the CPU only: what `layers.same_conv` asks to pick its weight gradient."""
+    cases = [
+        ("", "0", False),
+        ("", "1", True),
+        ("--xla_backend_optimization_level=0", "0", True),
+        ("--xla_backend_optimization_level=2", "1", False),
+        ("--xla_foo=1 --xla_backend_optimization_level=0", "", True),
+    ]
+    for flags, fast, expect in cases:
+        monkeypatch.setenv("XLA_FLAGS", flags)
+        monkeypatch.setenv(xla_options.FAST_COMPILE, fast)
+        assert xla_options.unoptimised_codegen("cpu") is expect, (flags, fast)
+        assert xla_options.unoptimised_codegen("gpu") is False

@@ -117,6 +117,9 @@ def _conv_bwd(stride, padding, precision, preferred_element_type, res, g):
     if stride == 2:  # linear in w: the vjp at any point is the weight gradient
         _, vjp_w = jax.vjp(lambda w_: _space_to_depth_conv(x, w_, padding, precision, preferred_element_type), w)
         dw = vjp_w(g)[0]
+    elif _xla_weight_grad():
+        _, vjp_w = jax.vjp(lambda w_: _direct(x, w_, stride, padding, precision, preferred_element_type), w)
+        dw = vjp_w(g)[0]
     else:
         dw = _taps_weight_grad(x, g, w.shape[0], padding, precision, preferred_element_type)
     return vjp_x(g)[0], dw.astype(w.dtype)
@@ -137,6 +140,18 @@ def strided_conv(lhs, rhs, window_strides, padding, **kw):
     if lhs.ndim != 4 or rhs.shape[1] != k or k % 2 == 0 or tuple(window_strides) != (2, 2) or not sym or not _plain(kw):
         return lax.conv_general_dilated(lhs, rhs, window_strides, padding, **kw)
     return _conv(lhs, rhs, 2, p, kw.get("precision"), kw.get("preferred_element_type"))
+
+
+def _xla_weight_grad() -> bool:
+    """Whether `same_conv` takes XLA's own weight gradient instead of the taps: in programs compiled
+    at LLVM level 0 (`xla_options.unoptimised_codegen`, the fast compiles of notebooks and tests),
+    where the taps' k^2 row-window slices become unvectorised copy loops. Tiny preset's training
+    step at 256 px there (2-core AMD EPYC Zen 5, 2026-12-24, back to back): taps 1.22-1.34 s per
+    step and 12.6-13.2 s to compile, XLA's 0.66-0.87 s and 11.2-11.7 s; at the default level the
+    taps are the faster (`same_conv`)."""
+    from adamatcher_jax import xla_options
+
+    return xla_options.unoptimised_codegen()
 
 
 def _taps_weight_grad(x, g, k: int, padding: int, precision, preferred_element_type):
@@ -173,7 +188,8 @@ def same_conv(lhs, rhs, window_strides, padding, **kw):
     as a convolution whose window is the whole image; its YNNPACK kernel runs it far below the
     machine's matmul rate when the batch is large and the image small: the fine heatmap conv of the
     official model in training (384 windows of 25x25, 128 channels) took 7.0 s of an 18-20 s step,
-    the taps 0.4 s (docs/history/measurement_log.md, 2026-12-24). Other cases go to the convolution."""
+    the taps 0.4 s (docs/history/measurement_log.md, 2026-12-24). Programs compiled at LLVM level 0
+    take XLA's weight gradient (`_xla_weight_grad`). Other cases go to the convolution."""
     k = rhs.shape[0]
     p = k // 2
     sym = not isinstance(padding, str) and all(tuple(q) == (p, p) for q in padding)
