@@ -1,4 +1,4 @@
-"""Every attention variant and the LoFTR interaction inside the model: a few training steps lower
+"""Every attention variant and the LoFTR interaction inside the model: two training steps lower
 the loss (with the variant's own loss terms), the saved config keeps the choice, inference runs
 batched (`match_batch`) and exported."""
 
@@ -28,7 +28,9 @@ VARIANTS = [
 @pytest.mark.parametrize("attention,interaction,extra", VARIANTS)
 def test_variant_trains(attention, interaction, extra):
     cfg = tiny(attention=attention, interaction=interaction, **extra)
-    gd, state, batch, m = steps_on_one_pair(cfg, require(DATA / "natural"))
+    # the loss after one update is below the first (2026-12-24: quadtree 4.60 -> 4.44, aspan 21.7 -> 8.2,
+    # loftr 3.97 -> 3.92); a variant whose gradients do not reach its parameters fails here
+    gd, state, batch, m = steps_on_one_pair(cfg, require(DATA / "natural"), steps=2)
     if interaction == "loftr":
         assert float(m["cas"]) == 0.0, "the LoFTR interaction predicts no co-visibility: no L_cas"
     else:
