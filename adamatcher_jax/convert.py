@@ -14,11 +14,13 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import os
 import re
 from collections.abc import Mapping
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
@@ -368,8 +370,21 @@ def load_official(
         cfg = dataclasses.replace(saved, **mine)
     else:
         cfg = dataclasses.replace(cfg or AdaMatcherConfig(), **mine)
-    model = nnx.eval_shape(lambda: AdaMatcher(cfg))  # no random init: every value is overwritten
-    return load_official_into(model, sd, source=os.fspath(path))
+    return load_official_into(abstract_model(cfg), sd, source=os.fspath(path))
+
+
+def abstract_model(cfg: AdaMatcherConfig) -> AdaMatcher:
+    """A fresh model of `cfg` whose variables hold shapes only (`jax.ShapeDtypeStruct`), to be
+    filled with weights: no random initialisation. The model's structure is traced once per config
+    (`nnx.eval_shape`, 0.6-1.0 s for the outdoor config on a 2-core AMD EPYC) and kept; each call
+    builds new variables from it, so models of the same config never share state."""
+    graphdef, state = _abstract_split(cfg)
+    return nnx.merge(graphdef, jax.tree.map(lambda x: x, state))  # new Variable objects per call
+
+
+@functools.lru_cache(maxsize=16)
+def _abstract_split(cfg: AdaMatcherConfig):
+    return nnx.split(nnx.eval_shape(lambda: AdaMatcher(cfg)))
 
 
 def run_checkpoint(path) -> tuple[str | None, int | None]:

@@ -33,6 +33,30 @@ def test_round_trip_official_weights(tmp_path):
     assert n_params == 10_910_450  # spec section 19
 
 
+def test_models_of_one_config_share_the_traced_structure_but_no_state(tmp_path, monkeypatch):
+    """Loading twice traces the architecture once (`convert.abstract_model`'s cache) and gives two
+    models whose variables are distinct objects: changing one leaves the other as loaded."""
+    import jax
+
+    convert._abstract_split.cache_clear()
+    traces = []
+    eval_shape = nnx.eval_shape
+    monkeypatch.setattr(nnx, "eval_shape", lambda f: traces.append(1) or eval_shape(f))
+    cfg = tiny()
+    path = tmp_path / "tiny.npz"
+    convert.save_npz(AdaMatcher(cfg, rngs=nnx.Rngs(0)), path)
+    a, b = convert.load_official(path), convert.load_official(path)
+    assert len(traces) == 1
+    va, vb = (dict(nnx.to_flat_state(nnx.state(m))) for m in (a, b))
+    assert set(va) == set(vb) and all(va[k] is not vb[k] for k in va)
+    key = next(k for k in va if isinstance(va[k], nnx.Param))
+    before = np.asarray(vb[key].get_value()).copy()
+    va[key].set_value(va[key].get_value() + 1.0)
+    np.testing.assert_array_equal(np.asarray(dict(nnx.to_flat_state(nnx.state(b)))[key].get_value()), before)
+    abstract = dict(nnx.to_flat_state(nnx.state(convert.abstract_model(cfg))))
+    assert all(isinstance(v.get_value(), jax.ShapeDtypeStruct) for v in abstract.values()), "the cached structure holds shapes only"
+
+
 def test_prefixes_are_stripped():
     model = AdaMatcher(tiny(), rngs=nnx.Rngs(0))
     sd = {"matcher." + k: v for k, v in convert.export_official(model).items()}
