@@ -378,7 +378,10 @@ def abstract_model(cfg: AdaMatcherConfig) -> AdaMatcher:
     filled with weights: no random initialisation. The model's structure is traced once per config
     (`nnx.eval_shape`, 0.6-1.0 s for the outdoor config on a 2-core AMD EPYC) and kept; each call
     builds new variables from it, so models of the same config never share state."""
-    graphdef, state = _abstract_split(cfg)
+    try:
+        graphdef, state = _abstract_split(cfg)
+    except TypeError:  # a config with unhashable fields (lists): traced without the cache
+        graphdef, state = _abstract_split.__wrapped__(cfg)
     return nnx.merge(graphdef, jax.tree.map(lambda x: x, state))  # new Variable objects per call
 
 

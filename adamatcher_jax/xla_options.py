@@ -97,12 +97,17 @@ def fast_compile_options(platform: str | None = None) -> dict:
 def unoptimised_codegen(platform: str | None = None) -> bool:
     """Whether the library's programs on `platform` (default backend) are compiled at LLVM's
     optimisation level 0: on the CPU, with `--xla_backend_optimization_level=0` in `XLA_FLAGS`, or
-    with fast compiles (`ADAMATCHER_JAX_FAST_COMPILE`) unless `XLA_FLAGS` sets another level. Code
-    chosen by its speed asks this at trace time (`adamatcher_jax.nn.layers.same_conv`)."""
+    with fast compiles (`ADAMATCHER_JAX_FAST_COMPILE`, where this XLA knows the option) unless
+    `XLA_FLAGS` sets another level. Code chosen by its speed asks this at trace time
+    (`adamatcher_jax.nn.layers.same_conv`): programs that take no compile options (`jax.pmap`, a
+    plain `jax.jit`) compile at `XLA_FLAGS`' level, so with fast compiles alone they get the level-0
+    form at the default level (slower, same results)."""
     if not _cpu(platform):
         return False
-    level = re.findall(r"--xla_backend_optimization_level=(\d+)", os.environ.get("XLA_FLAGS", ""))
-    return int(level[-1]) == 0 if level else fast_compile()
+    level = re.findall(r"--xla_backend_optimization_level=[\"']?(\d+)", os.environ.get("XLA_FLAGS", ""))
+    if level:  # XLA reads the last one
+        return int(level[-1]) == 0
+    return fast_compile() and fast_compile_options(platform).get("xla_backend_optimization_level") == 0
 
 
 def compiler_options(platform: str | None = None) -> dict:

@@ -55,6 +55,8 @@ def test_models_of_one_config_share_the_traced_structure_but_no_state(tmp_path, 
     np.testing.assert_array_equal(np.asarray(dict(nnx.to_flat_state(nnx.state(b)))[key].get_value()), before)
     abstract = dict(nnx.to_flat_state(nnx.state(convert.abstract_model(cfg))))
     assert all(isinstance(v.get_value(), jax.ShapeDtypeStruct) for v in abstract.values()), "the cached structure holds shapes only"
+    listed = convert.abstract_model(tiny(block_dims=[16, 24, 32]))  # unhashable fields: no cache, same model
+    assert {k: v.shape for k, v in nnx.to_flat_state(nnx.state(listed))} == {k: v.shape for k, v in abstract.items()}
 
 
 def test_prefixes_are_stripped():

@@ -235,7 +235,7 @@ def test_parameter_gradients_equal_official(run):
     PZs - / - / 5e-5, TP - / - / 6.0e-3; on an AMD EPYC Zen 5 (AVX-512, 2026-12-24) PZ 8.8e-4 /
     6.9e-4 / 7.0e-4, PZs 1.03e-2 (`layers2.0.q_proj`) / 3.3e-3 / 1.6e-3, TP 6.0e-3 / 4.4e-3 /
     5.0e-3. Tolerances: 2e-2 relative per parameter of the branch and 1e-2 for their RMS, 3e-3 for
-    the parameters downstream of it (`DOWNSTREAM`, measured <= 2.3e-4 on both), the total within
+    the parameters downstream of it (`DOWNSTREAM`, measured <= 2e-3 on the Zen 3, 2.3e-4 on the Zen 5), the total within
     1e-2. A norm below 1e-6 of the total (the decoder's first self-attention, whose single query
     token makes it a constant; the heatmap bias a softmax ignores) is rounding noise in both codes:
     within 1e-6 of the total, absolute. A gradient path the official graph does not have, or one it
@@ -279,9 +279,9 @@ def test_gradients_at_the_loss_inputs_equal_official(run):
     values within 2e-3, the norm within 5e-2 -- it is dominated by the few negatives just below the
     clamp at 1 - 1e-6, where the gradient is ~1 / (1 - P) ~ 1e6 and float32 noise in P decides
     which side of the clamp an entry falls (TP: 2.1 %; PZ / PZs: 3e-4). The first four rows entry by
-    entry within 1e-3 of their largest plus 2e-2 relative: on an AMD EPYC Zen 5 one of PZ's 4032
-    entries is 0.9 % from the official one (0.04320 against 0.04358; the rest within 1e-3 of the
-    largest), as the cas gradients above move with float32 noise in the scores."""
+    entry within 1e-3 of their largest, but for at most one entry within 2e-2 of its own value: on
+    an AMD EPYC Zen 5 one of PZ's 4032 entries is 0.9 % from the official one (0.04320 against
+    0.04358, the largest 0.222), as the cas gradients above move with float32 noise in the scores."""
     lz = run["lz"]
     g_cas0, g_cas1, g_p0, g_p1, g_rel = (np.asarray(x) for x in run["aux"]["input_grads"])
     assert _rel(g_cas0, lz["grad.cas_score0"][0]) <= 2e-2 and _rel(g_cas1, lz["grad.cas_score1"][0]) <= 2e-2
@@ -290,7 +290,9 @@ def test_gradients_at_the_loss_inputs_equal_official(run):
     key = f"grad.mask{m_dir}_scores"
     np.testing.assert_allclose(np.linalg.norm(g_p.astype(np.float64)), float(lz[key + "@norm"]), rtol=5e-2)
     rows = lz[key + "@rows0_3"]
-    np.testing.assert_allclose(g_p[:4], rows, atol=1e-3 * max(np.abs(rows).max(), np.abs(g_p[:4]).max(), 1e-12), rtol=2e-2)
+    err = np.abs(g_p[:4] - rows)
+    off = err > 1e-3 * max(np.abs(rows).max(), np.abs(g_p[:4]).max(), 1e-12)
+    assert off.sum() <= 1 and np.all(err[off] <= 2e-2 * np.abs(rows[off])), (int(off.sum()), err[off], rows[off])
     idx = lz[key + "@pos_idx"]
     np.testing.assert_allclose(g_p[idx[:, 0], idx[:, 1]], lz[key + "@pos_val"], rtol=2e-3, atol=1e-9)
     d = int(lz["coarse.fine_direction"])

@@ -4,8 +4,10 @@ batched (`match_batch`) and exported."""
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from flax import nnx
 
@@ -24,13 +26,31 @@ VARIANTS = [
 ]
 
 
+# the parameters each attention adds to the official tree (`test_parameters_of_each_variant`)
+OWN = {"quadtree": ("level_weights", "merge.bias"), "aspan": ("flow_decoder", "pos_transform", "flow_init"), "full": ()}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("attention,interaction,extra", VARIANTS)
 def test_variant_trains(attention, interaction, extra):
     cfg = tiny(attention=attention, interaction=interaction, **extra)
     # the loss after one update is below the first (2026-12-24: quadtree 4.60 -> 4.44, aspan 21.7 -> 8.2,
-    # loftr 3.97 -> 3.92); a variant whose gradients do not reach its parameters fails here
+    # loftr 3.97 -> 3.92)
     gd, state, batch, m = steps_on_one_pair(cfg, require(DATA / "natural"), steps=2)
+    # and the variant's own parameters received gradients: Adam's first moment is non-zero on each
+    adam = [
+        x
+        for x in jax.tree.leaves(state.opt_state, is_leaf=lambda x: isinstance(x, optax.ScaleByAdamState))
+        if isinstance(x, optax.ScaleByAdamState)
+    ]
+    name = lambda path: ".".join(str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path)  # noqa: E731
+    mu = {name(p): float(np.abs(np.asarray(v)).max()) for p, v in jax.tree_util.tree_flatten_with_path(adam[0].mu)[0]}
+    own = OWN[attention] + (("feature_interaction.layers.",) if interaction == "loftr" else ())  # all of LoFTR's
+    mine = {k: v for k, v in mu.items() if any(n in k for n in own)}
+    assert len(adam) == 1 and (mine or not own) and all(v > 0 for v in mine.values()), (
+        sorted(mine)[:5],
+        [k for k, v in mine.items() if v == 0],
+    )
     if interaction == "loftr":
         assert float(m["cas"]) == 0.0, "the LoFTR interaction predicts no co-visibility: no L_cas"
     else:

@@ -129,9 +129,18 @@ def test_unoptimised_codegen_follows_fast_compiles_and_the_flags(monkeypatch):
         ("--xla_backend_optimization_level=0", "0", True),
         ("--xla_backend_optimization_level=2", "1", False),
         ("--xla_foo=1 --xla_backend_optimization_level=0", "", True),
+        ('--xla_backend_optimization_level="0"', "", True),
+        ("--xla_backend_optimization_level=0 --xla_backend_optimization_level=3", "1", False),  # the last one
     ]
     for flags, fast, expect in cases:
         monkeypatch.setenv("XLA_FLAGS", flags)
         monkeypatch.setenv(xla_options.FAST_COMPILE, fast)
         assert xla_options.unoptimised_codegen("cpu") is expect, (flags, fast)
         assert xla_options.unoptimised_codegen("gpu") is False
+    # what `same_conv` asks at trace time
+    from adamatcher_jax.nn import layers
+
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=0")
+    assert layers._xla_weight_grad() is (jax.default_backend() == "cpu")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=2")
+    assert layers._xla_weight_grad() is False
