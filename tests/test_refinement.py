@@ -218,6 +218,46 @@ def test_same_conv_forward_is_the_convolution_and_its_weight_gradient_matches(k,
     assert conv(3, 8, k, 1, rngs=nnx.Rngs(0)).conv_general_dilated is same_conv
 
 
+@pytest.mark.slow
+def test_both_weight_gradient_forms_agree_through_the_backbone(monkeypatch):
+    """The two forms `same_conv` chooses between (the k^2 taps at the default level, XLA's own at
+    LLVM level 0) give the same weight gradients through the tiny preset's whole backbone in
+    training mode (BatchNorm with batch statistics; 14 stride-1 convolutions), to float32 rounding."""
+    from adamatcher_jax.config import tiny
+    from adamatcher_jax.nn import layers
+    from adamatcher_jax.nn.model import AdaMatcher
+
+    model = AdaMatcher(tiny(), rngs=nnx.Rngs(0))
+    model.train()
+    gd, params, rest = nnx.split(model.backbone, nnx.Param, ...)
+    x = jnp.asarray(np.random.default_rng(0).uniform(0, 1, (2, 64, 64, 3)), jnp.float32)
+
+    def loss(bb):
+        f8, f2 = bb(x)
+        return jnp.sum(f8 * f8) + jnp.sum(jnp.sin(f2))
+
+    @jax.jit
+    def weight_grads(p, r):  # the statistics' update stays inside the trace
+        return nnx.grad(loss)(nnx.merge(gd, p, r))
+
+    grads, calls, taps_fn = {}, [], layers._taps_weight_grad
+    monkeypatch.setattr(layers, "_taps_weight_grad", lambda *a: calls.append(1) or taps_fn(*a))
+    for form in (False, True):
+        monkeypatch.setattr(layers, "_xla_weight_grad", lambda form=form: form)
+        with jax.default_matmul_precision("highest"):
+            grads[form] = jax.tree.leaves(weight_grads(params, rest))
+        weight_grads.clear_cache()  # the form is chosen at trace time
+        if not form:
+            n_taps, calls[:] = len(calls), []
+    assert n_taps >= 10 and not calls, (n_taps, len(calls))  # each form ran where it was asked for
+    taps, xla = grads[False], grads[True]
+    assert len(taps) == len(xla) > 20
+    for a, b in zip(taps, xla):
+        a, b = np.asarray(a), np.asarray(b)
+        assert np.abs(a).max() > 0
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-4 * np.abs(a).max())
+
+
 def _group_norm_reference(x, scale, bias, groups, mask, eps=1e-5):
     """torch.nn.GroupNorm's two-pass statistics in float64, restricted to the mask's positions."""
     x = np.asarray(x, np.float64)
