@@ -43,8 +43,7 @@ def test_variant_trains(attention, interaction, extra):
         for x in jax.tree.leaves(state.opt_state, is_leaf=lambda x: isinstance(x, optax.ScaleByAdamState))
         if isinstance(x, optax.ScaleByAdamState)
     ]
-    name = lambda path: ".".join(str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path)  # noqa: E731
-    mu = {name(p): float(np.abs(np.asarray(v)).max()) for p, v in jax.tree_util.tree_flatten_with_path(adam[0].mu)[0]}
+    mu = {".".join(map(str, p)): float(np.abs(np.asarray(v.get_value())).max()) for p, v in nnx.to_flat_state(adam[0].mu)}
     own = OWN[attention] + (("feature_interaction.layers.",) if interaction == "loftr" else ())  # all of LoFTR's
     mine = {k: v for k, v in mu.items() if any(n in k for n in own)}
     assert len(adam) == 1 and (mine or not own) and all(v > 0 for v in mine.values()), (
