@@ -127,9 +127,9 @@ def load_official_into(model: AdaMatcher, state_dict: Mapping[str, np.ndarray], 
             lines.append(f"  wrong shapes ({len(wrong)}): " + "; ".join(wrong[:20]) + (" ..." if len(wrong) > 20 else ""))
         raise CheckpointError("\n".join(lines))
     state = nnx.state(model)
-    flat_vals = dict(new)
+    flat_vals = dict(zip((p for p, _ in new), jax.device_put([w for _, w in new])))  # one transfer, no per-array dispatch
     for path, var in nnx.to_flat_state(state):
-        var.set_value(jnp.asarray(flat_vals[path]))
+        var.set_value(flat_vals[path])
     nnx.update(model, state)
     return model
 
@@ -376,7 +376,7 @@ def load_official(
 def abstract_model(cfg: AdaMatcherConfig) -> AdaMatcher:
     """A fresh model of `cfg` whose variables hold shapes only (`jax.ShapeDtypeStruct`), to be
     filled with weights: no random initialisation. The model's structure is traced once per config
-    (`nnx.eval_shape`, 0.6-1.0 s for the outdoor config on a 2-core AMD EPYC) and kept; each call
+    (`nnx.eval_shape`, 0.3 s for the outdoor config on a 2-core AMD EPYC) and kept; each call
     builds new variables from it, so models of the same config never share state."""
     try:
         graphdef, state = _abstract_split(cfg)
@@ -385,9 +385,22 @@ def abstract_model(cfg: AdaMatcherConfig) -> AdaMatcher:
     return nnx.merge(graphdef, jax.tree.map(lambda x: x, state))  # new Variable objects per call
 
 
+class _ShapeOnlyRngs:
+    """The key source of a model traced for its shapes (`nnx.eval_shape`): `params()` hands out one
+    key and updates no counter. With `nnx.Rngs`, each key bumps a counter variable, and flax's
+    check of that update asks the traced counter for its sharding, whose error message JAX builds
+    by walking the whole trace so far (quadratic in the number of parameters: 1.2-1.5 s of the
+    outdoor config's 1.5 s trace on a 2-core AMD EPYC Zen 5, 2026-12-24, against 0.3 s without).
+    The values are never computed, so one key serves every parameter; the model keeps no key
+    source, so its structure is that of a model built with `nnx.Rngs` (tested)."""
+
+    def params(self):
+        return jax.random.key(0)
+
+
 @functools.lru_cache(maxsize=16)
 def _abstract_split(cfg: AdaMatcherConfig):
-    return nnx.split(nnx.eval_shape(lambda: AdaMatcher(cfg)))
+    return nnx.split(nnx.eval_shape(lambda: AdaMatcher(cfg, rngs=_ShapeOnlyRngs())))
 
 
 def run_checkpoint(path) -> tuple[str | None, int | None]:

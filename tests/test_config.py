@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from adamatcher_jax import AdaMatcher
 from adamatcher_jax.config import PRESETS, AdaMatcherConfig, small, tiny
+from adamatcher_jax.convert import abstract_model
 
 from .conftest import REPO
 
 
 def _params(cfg):
-    model = nnx.eval_shape(lambda: AdaMatcher(cfg))  # shapes only, no random init
+    model = abstract_model(cfg)  # shapes only, no random init
     return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(nnx.state(model, nnx.Param)))
 
 

@@ -59,6 +59,23 @@ def test_models_of_one_config_share_the_traced_structure_but_no_state(tmp_path, 
     assert {k: v.shape for k, v in nnx.to_flat_state(nnx.state(listed))} == {k: v.shape for k, v in abstract.items()}
 
 
+@pytest.mark.parametrize(
+    "kw",
+    [{}, {"attention": "quadtree"}, {"attention": "aspan"}, {"interaction": "loftr"}, {"interaction": "loftr", "attention": "aspan"}],
+    ids=["official", "quadtree", "aspan", "loftr", "loftr_aspan"],
+)
+def test_abstract_model_has_the_structure_of_a_model_built_with_rngs(kw):
+    """`abstract_model` traces the architecture with a key source that keeps no counter: the
+    graph (modules, static fields, variable types) and every variable's shape and dtype are those
+    of the model built with `nnx.Rngs`, for the official architecture and each variant."""
+    cfg = tiny(**kw)
+    graphdef, state = convert._abstract_split(cfg)
+    ref_graphdef, ref_state = nnx.split(nnx.eval_shape(lambda: AdaMatcher(cfg, rngs=nnx.Rngs(0))))
+    assert graphdef == ref_graphdef
+    shapes = {p: (v.get_value().shape, v.get_value().dtype, type(v)) for p, v in nnx.to_flat_state(state)}
+    assert shapes == {p: (v.get_value().shape, v.get_value().dtype, type(v)) for p, v in nnx.to_flat_state(ref_state)}
+
+
 def test_prefixes_are_stripped():
     model = AdaMatcher(tiny(), rngs=nnx.Rngs(0))
     sd = {"matcher." + k: v for k, v in convert.export_official(model).items()}

@@ -13,7 +13,7 @@ from flax import nnx
 
 from adamatcher_jax import AdaMatcher, tiny, xla_options
 from adamatcher_jax.api import functional
-from adamatcher_jax.convert import save_npz
+from adamatcher_jax.convert import abstract_model, save_npz
 
 from .conftest import DATA, require, steps_on_one_pair
 
@@ -73,7 +73,7 @@ def test_parameters_of_each_variant():
     """The variants add exactly their own parameters to the official tree."""
 
     def names(**kw):
-        m = nnx.eval_shape(lambda: AdaMatcher(tiny(**kw), rngs=nnx.Rngs(0)))
+        m = abstract_model(tiny(**kw))  # the structure of a model built with nnx.Rngs (test_convert)
         return {".".join(map(str, p)) for p, _ in nnx.to_flat_state(nnx.state(m, nnx.Param))}
 
     base = names()

@@ -8,12 +8,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from flax import nnx
 
 from adamatcher_jax import bundled, io, xla_options
 from adamatcher_jax.api import functional
-from adamatcher_jax.convert import load_official, load_official_into, pop_saved_config, read_state_dict
-from adamatcher_jax.nn.model import AdaMatcher
+from adamatcher_jax.convert import abstract_model, load_official, load_official_into, pop_saved_config, read_state_dict
 from adamatcher_jax.widen import _head_order, _split, widen_fine, widen_npz
 
 ASSETS = bundled.default_weights().parent
@@ -31,8 +29,7 @@ def wide(narrow):
 
 
 def _model(cfg, sd):
-    m = nnx.eval_shape(lambda: AdaMatcher(cfg))
-    return load_official_into(m, sd)
+    return load_official_into(abstract_model(cfg), sd)
 
 
 def _match(cfg, sd, p0, p1):
