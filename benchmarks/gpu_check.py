@@ -280,10 +280,10 @@ def forward_case(model, case: str, inputs, repeats: int, budget: float, max_batc
     def args(b):
         return [np.stack([x] * b) for x in (im0, im1, *kw)]
 
-    compiled = {}
-    for b in (1, 2):
-        compiled[b], _ = _compile(vm, variables, *args(b))
-    mem = {b: _mem_bytes(c) for b, c in compiled.items()}
+    # batch 1's memory from the plain program (the vmapped one differs by its batch axis only; the
+    # extrapolated batch is checked on its own compiled program below), batch 2's from the vmapped
+    compiled = {2: _compile(vm, variables, *args(2))[0]}
+    mem = {1: _mem_bytes(c1), 2: _mem_bytes(compiled[2])}
     if not mem[1] or not mem[2]:
         res["largest_batch"] = None
         return res
