@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
-from . import io, xla_options
+from . import io, program_cache, xla_options
 from .api import functional
 from .nn.model import AdaMatcher
 
@@ -90,10 +90,9 @@ class Matcher:
 
         self.cache_dir = compile_cache.enable() if compilation_cache else None
         self.model = model
-        apply, self.variables = functional(model)
-        self._jit = xla_options.jit(apply)
+        self._apply, self.variables = functional(model)
         batched, _ = functional(model, batch_axis="pairs")
-        self._jit_batch = xla_options.jit(jax.vmap(batched, in_axes=(None, 0, 0, 0, 0, 0, 0), axis_name="pairs"))
+        self._apply_batch = jax.vmap(batched, in_axes=(None, 0, 0, 0, 0, 0, 0), axis_name="pairs")
         self._compiled: dict = {}
 
     @classmethod
@@ -134,13 +133,19 @@ class Matcher:
             t = time.perf_counter()
             args = (p0.image, p1.image, p0.mask, p1.mask, p0.scale, p1.scale)
             if batch is None:
-                self._compiled[key] = self._jit.lower(self.variables, *args).compile()
+                fn, name = self._apply, "Matcher.forward"
             else:
-                specs = [jax.ShapeDtypeStruct((batch, *np.shape(a)), np.asarray(a).dtype) for a in args]
-                self._compiled[key] = self._jit_batch.lower(self.variables, *specs).compile()
+                args = [jax.ShapeDtypeStruct((batch, *np.shape(a)), np.asarray(a).dtype) for a in args]
+                fn, name = self._apply_batch, "Matcher.forward_batch"
+            opts = xla_options.compiler_options()
+            prog = program_cache.compiled(
+                name, fn, (self.variables, *args), model=self.model, compiler_options=opts, enabled=self.cache_dir is not None
+            )
+            self._compiled[key] = prog
             if log:
                 how = "loaded from the compilation cache" if compile_cache.counts()[0] > hits0 else "compiled"
-                log(f"{how} in {time.perf_counter() - t:.1f} s")
+                traced = " (its traced program read from the program cache)" if prog.cached == "read" else ""
+                log(f"{how} in {time.perf_counter() - t:.1f} s{traced}")
         return self._compiled[key]
 
     def match(self, image0, image1, *, resize: int | None = 832, square: bool = True, log=None) -> MatchResult:

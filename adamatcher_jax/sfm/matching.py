@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from .. import io, xla_options
+from .. import io, program_cache, xla_options
 from ..matcher import MatchResult, _result
 from ..nn.model import AdaMatcher
 
@@ -47,8 +47,7 @@ class CollectionMatcher:
     def __init__(self, model: AdaMatcher, prepare, *, cache_bytes: int = 4 << 30, devices=None, compilation_cache: bool = True):
         from .. import compile_cache
 
-        if compilation_cache:
-            compile_cache.enable()
+        self._program_cache = bool(compilation_cache and compile_cache.enable())
         self.model, self.prepare = model, prepare
         graphdef, params, rest = nnx.split(model, nnx.Param, ...)
         self.variables = (params, rest)
@@ -64,9 +63,9 @@ class CollectionMatcher:
         def covisible(variables, f8_0, f8_1, mask0, mask1):
             return nnx.merge(graphdef, *variables).covisibility_features(f8_0, f8_1, mask0, mask1)
 
-        self._features = xla_options.jit(features)
-        self._covisible = xla_options.jit(jax.vmap(covisible, in_axes=(None, 0, 0, 0, 0)))
-        self._pairs = xla_options.jit(jax.vmap(pair, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0), axis_name="pairs"))
+        self._features = features
+        self._covisible = jax.vmap(covisible, in_axes=(None, 0, 0, 0, 0))
+        self._pairs = jax.vmap(pair, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0), axis_name="pairs")
         self._cache: collections.OrderedDict = collections.OrderedDict()
         self._cache_bytes, self._limit = 0, cache_bytes
         self._prepared: dict[str, io.PreparedImage] = {}
@@ -87,8 +86,10 @@ class CollectionMatcher:
             self._cache.move_to_end(key)
             return self._cache[key]
         p = self._prep(name)
+        image = jax.device_put(p.image, device)
+        fn = self._program("CollectionMatcher.features", self._features, ("features", image.shape, device), (self._vars_on[device], image))
         t = time.perf_counter()
-        f = self._features(self._vars_on[device], jax.device_put(p.image, device))
+        f = fn(self._vars_on[device], image)
         jax.block_until_ready(f)
         self.stats.backbone_runs += 1
         self.stats.backbone_seconds += time.perf_counter() - t
@@ -154,15 +155,12 @@ class CollectionMatcher:
                 jax.device_put(np.stack([p.mask for p in p1]), dev),
             )
             key = ("overlap", tuple(a.shape for a in args), dev)
-            if key not in self._compiled:
-                if log:
-                    (h0, w0), (h1, w1) = p0[0].image.shape[:2], p1[0].image.shape[:2]
-                    log(f"compiling the co-visibility screen for {h0}x{w0} + {h1}x{w1} pairs, batches of {batch} ...")
-                t = time.perf_counter()
-                self._compiled[key] = self._covisible.lower(self._vars_on[dev], *args).compile()
-                self.stats.compile_seconds += time.perf_counter() - t
+            if key not in self._compiled and log:
+                (h0, w0), (h1, w1) = p0[0].image.shape[:2], p1[0].image.shape[:2]
+                log(f"compiling the co-visibility screen for {h0}x{w0} + {h1}x{w1} pairs, batches of {batch} ...")
+            fn = self._program("CollectionMatcher.covisible", self._covisible, key, (self._vars_on[dev], *args))
             t = time.perf_counter()
-            cas0, cas1 = jax.device_get(self._compiled[key](self._vars_on[dev], *args))
+            cas0, cas1 = jax.device_get(fn(self._vars_on[dev], *args))
             self.stats.screen_seconds += time.perf_counter() - t
             for j, pair in enumerate(chunk):
                 v0, v1 = p0[j].mask[::8, ::8], p1[j].mask[::8, ::8]
@@ -189,12 +187,20 @@ class CollectionMatcher:
             ),
         )
         key = (tuple(a.shape for a in args), device)
-        if key not in self._compiled:
-            if log:
-                (h0, w0), (h1, w1) = p0[0].image.shape[:2], p1[0].image.shape[:2]
-                log(f"compiling the pair stages for {h0}x{w0} + {h1}x{w1}, batches of {batch} ...")
-            t = time.perf_counter()
-            self._compiled[key] = self._pairs.lower(self._vars_on[device], *args).compile()
-            self.stats.compile_seconds += time.perf_counter() - t
+        if key not in self._compiled and log:
+            (h0, w0), (h1, w1) = p0[0].image.shape[:2], p1[0].image.shape[:2]
+            log(f"compiling the pair stages for {h0}x{w0} + {h1}x{w1}, batches of {batch} ...")
+        fn = self._program("CollectionMatcher.pairs", self._pairs, key, (self._vars_on[device], *args))
         t = time.perf_counter()
-        return t, self._compiled[key](self._vars_on[device], *args)
+        return t, fn(self._vars_on[device], *args)
+
+    def _program(self, name: str, fn, key, args):
+        """The compiled program of `fn` for `args` (once per key; the traced program from the
+        program cache where the compilation cache is on)."""
+        if key not in self._compiled:
+            t = time.perf_counter()
+            self._compiled[key] = program_cache.compiled(
+                name, fn, args, model=self.model, compiler_options=xla_options.compiler_options(), enabled=self._program_cache
+            )
+            self.stats.compile_seconds += time.perf_counter() - t
+        return self._compiled[key]
