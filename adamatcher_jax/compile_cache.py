@@ -9,6 +9,8 @@ compiled executable from disk instead.
   that the user already set is respected and left as it is.
 * Opt out: `ADAMATCHER_JAX_NO_CACHE=1`, `adamatcher-jax ... --no-cache`, or
   `Matcher(..., compilation_cache=False)`.
+* The traced programs of `Matcher` and `CollectionMatcher` are kept in `programs/` of the same
+  folder and follow the same switch (`adamatcher_jax.program_cache`).
 """
 
 from __future__ import annotations
