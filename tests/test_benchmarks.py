@@ -336,3 +336,18 @@ def test_gpu_check_cpu_quick_path(tmp_path, monkeypatch):
     # the batch search: linear in the batch from the memory of batches 1 and 2
     assert mod.largest_batch(10, 14, 30) == 6 and mod.largest_batch(10, 14, 30, max_batch=4) == 4
     assert mod.largest_batch(10, 14, 5) == 1  # not even batch 1 fits: 1, reported with its memory
+
+
+@pytest.mark.slow
+def test_startup_benchmark_times_both_program_modes(tmp_path):
+    """benchmarks/startup.py (256 px, one repeat): a process that traces the program and one that
+    reads it (the script checks which did which); the phases and the match count reported, the
+    JSON written."""
+    mod = _load("startup")
+    out = tmp_path / "startup.json"
+    assert mod.main(["--repeats", "1", "--resize", "256", "--out", str(out)]) == 0  # asserts each mode's program source
+    res = json.loads(out.read_text())
+    assert set(res["modes"]) == {"traced", "read"} and res["resize"] == 256
+    for r in res["modes"].values():
+        assert r["matches"] > 0 and all(r[k] > 0 for k in ("import_s", "load_s", "compile_s", "process_s"))
+    assert res["modes"]["traced"]["matches"] == res["modes"]["read"]["matches"]

@@ -106,7 +106,8 @@ def test_the_key_follows_what_tracing_reads(model, monkeypatch):
     monkeypatch.setattr(program_cache, "source_hash", lambda: "edited")
     assert key() != base, "the library's code"
     monkeypatch.undo()
-    with jax.default_matmul_precision("highest"):
+    other = "bfloat16" if str(jax.config.jax_default_matmul_precision) == "highest" else "highest"  # (another module sets it)
+    with jax.default_matmul_precision(other):
         assert key() != base, "JAX's matmul precision"
     assert key() == base
 
@@ -120,7 +121,11 @@ def test_the_key_is_the_same_in_another_process(model):
         "leaves, tree = jax.tree.flatten((np.zeros((64, 96, 3), np.float32),)); "
         "print(program_cache.key('f', AdaMatcher(tiny(), rngs=nnx.Rngs(0)), leaves, tree, None))"
     )
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
+    env = dict(os.environ)  # the same JAX settings as this process (a test module sets the precision at import)
+    precision = jax.config.jax_default_matmul_precision
+    if precision is not None:
+        env["JAX_DEFAULT_MATMUL_PRECISION"] = str(precision)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, env=env)
     assert p.returncode == 0, p.stderr[-2000:]
     assert p.stdout.strip() == here
 
