@@ -173,15 +173,15 @@ def compiled(name: str, fn, args: tuple, *, model, compiler_options: dict | None
     leaves, in_tree = jax.tree.flatten(args)
     folder = directory() if enabled else None
     opts = compiler_options or {}
+
+    def flat(*xs):
+        return fn(*jax.tree.unflatten(in_tree, xs))
+
     if folder is not None and library_model(model):
         _register_outputs()
         path = folder / (key(name, model, leaves, in_tree, opts) + SUFFIX)
         exp, cached = _read(path), "read"
         if exp is None:
-
-            def flat(*xs):
-                return fn(*jax.tree.unflatten(in_tree, xs))
-
             try:
                 exp = jax.export.export(jax.jit(flat))(
                     *[jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False)) for x in leaves]
@@ -195,8 +195,4 @@ def compiled(name: str, fn, args: tuple, *, model, compiler_options: dict | None
         if exp is not None:
             c = jax.jit(exp.call, compiler_options=opts or None).lower(*leaves).compile()
             return Program(c, in_tree, cached)
-
-    def flat(*xs):
-        return fn(*jax.tree.unflatten(in_tree, xs))
-
     return Program(jax.jit(flat, compiler_options=opts or None).lower(*leaves).compile(), in_tree, None)
