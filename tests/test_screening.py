@@ -197,7 +197,12 @@ def test_mixed_folder_verifies_no_cross_scene_pair(tmp_path):
     colmap.verify(out / "database.db", out / "pairs.txt", seed=0)
     old = colmap.screen_verified(out / "database.db", min_inlier_ratio=0.1)
     assert any(old[k]["verified"] for k in cross), "COLMAP alone rejected every cross-scene pair: the floor is untested here"
-    assert any(cross[k]["why"].startswith("inlier ratio") for k in cross if old[k]["verified"])
+    # the floor removes them: directly, or as the pre-check (half the floor) before COLMAP's RANSAC
+    assert any(cross[k]["why"].startswith(("inlier ratio", "pre-check")) for k in cross if old[k]["verified"])
+    # the pre-check removes nothing the floor would keep: each pair it skipped, verified by COLMAP
+    # alone, stays below the floor
+    pre = [k for k, v in s["verification"]["pairs"].items() if v["why"].startswith("pre-check")]
+    assert all(old[k]["inliers"] < 0.15 * old[k]["matches"] for k in pre), [(k, old[k]) for k in pre]
 
 
 def test_cameras_that_disagree_with_their_verified_pairs_are_reported(tmp_path):
@@ -240,6 +245,41 @@ def test_cameras_that_disagree_with_their_verified_pairs_are_reported(tmp_path):
     assert "4.jpg" not in support  # no pose: not registered
     assert colmap.suspicious_cameras(support) == ["1.jpg", "2.jpg", "3.jpg"]
     assert colmap.suspicious_cameras({"a": {"pairs": 2, "supported": 0}}) == []  # too few pairs to judge
+
+
+def test_the_precheck_keeps_one_geometry_and_flags_unrelated_matches(tmp_path):
+    """`colmap.precheck`: matches that follow one two-view geometry (points of a plane seen by two
+    cameras, 20 % outliers) keep most of them as inliers, matches between unrelated point sets
+    fewer than half the floor, and a pair of under 8 matches is left to COLMAP; `screen_verified`
+    gives the pre-check's reason to the pairs below its floor and COLMAP's to the others."""
+    from adamatcher_jax.sfm import colmap
+
+    rng = np.random.default_rng(0)
+    n = 400
+    x0 = rng.uniform(0, 1600, (n, 2))
+    h = np.c_[x0, np.ones(n)] @ np.array([[0.9, 0.05, 30], [-0.04, 1.1, 10], [1e-4, 2e-5, 1]]).T
+    x1 = h[:, :2] / h[:, 2:]
+    wrong = rng.random(n) < 0.2
+    x1[wrong] = rng.uniform(0, 1600, (int(wrong.sum()), 2))
+    x2 = rng.uniform(0, 1600, (n, 2))
+    m = np.stack([np.arange(n)] * 2, 1).astype(np.uint32)
+    db_path = tmp_path / "database.db"
+    with pycolmap.Database.open(db_path) as db:
+        cam = db.write_camera(pycolmap.Camera(model="SIMPLE_RADIAL", width=1600, height=1600, params=[1600, 800, 800, 0]))
+        ids = [db.write_image(pycolmap.Image(name=f"{i}.jpg", camera_id=cam)) for i in range(4)]
+        for i, x in enumerate((x0, x1, x2, x2[:5])):
+            db.write_keypoints(ids[i], x.astype(np.float32))
+        db.write_matches(ids[0], ids[1], m)
+        db.write_matches(ids[0], ids[2], m)
+        db.write_matches(ids[0], ids[3], m[:5])
+    r = colmap.precheck(db_path)
+    assert set(r) == {"0.jpg 1.jpg", "0.jpg 2.jpg"}, r
+    floor = colmap.PRECHECK_FRACTION * colmap.MIN_INLIER_RATIO
+    assert r["0.jpg 1.jpg"] > 0.7 and r["0.jpg 2.jpg"] < floor, r
+    assert colmap.precheck(db_path) == r, "seeded: the same ratios again"
+    out = colmap.screen_verified(db_path, prechecked=r, precheck_floor=floor)
+    assert out["0.jpg 2.jpg"]["why"].startswith("pre-check: inlier ratio") and out["0.jpg 2.jpg"]["precheck_ratio"] < floor
+    assert out["0.jpg 1.jpg"]["why"] == "COLMAP's two-view verification found no geometry"  # not verified here, not pre-checked out
 
 
 @pytest.mark.slow

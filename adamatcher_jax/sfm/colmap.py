@@ -149,12 +149,48 @@ def verify(db_path: Path, pairs_path: Path, *, seed: int = 0, min_inlier_ratio: 
 MIN_INLIER_RATIO = 0.15
 
 
-def screen_verified(db_path: Path, *, min_inlier_ratio: float = MIN_INLIER_RATIO) -> dict[str, dict]:
+# The pre-check before COLMAP's verification (`precheck`): pairs whose fundamental-matrix inlier
+# ratio (OpenCV's MAGSAC++, the verification's 4 px) is below half the floor skip COLMAP's
+# RANSAC, which runs all its trials on a pair that does not overlap. Measured on the mixed
+# fountain-P11 + Herz-Jesus-P8 folder (bundled model, 640 px, 171 pairs; docs/RECONSTRUCTION.md):
+# 0.8 s for every pair against 25 s for COLMAP's verification; the 88 cross-scene pairs 0.05-0.097
+# (COLMAP's own ratios up to 0.108), the same-scene pairs that pass the floor 0.111 and above, so
+# half the floor (0.075) skips 54 cross-scene pairs and no same-scene one.
+PRECHECK_FRACTION = 0.5
+
+
+def precheck(db_path: Path, *, max_error: float = 4.0, iterations: int = 2000, seed: int = 0) -> dict[str, float]:
+    """Per matched pair "name0 name1" of the database (at least 8 matches): the fraction of its
+    raw matches that are inliers of a fundamental matrix fitted by OpenCV's MAGSAC++
+    (`cv2.USAC_MAGSAC`, `max_error` px, `iterations`, seeded)."""
+    import cv2
+
+    pycolmap = require_pycolmap()
+    out = {}
+    with pycolmap.Database.open(db_path) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        kps = {i: db.read_keypoints(i)[:, :2].astype(np.float64) for i in names}
+        pair_ids, matches = db.read_all_matches()
+    for pid, m in zip(pair_ids, matches):
+        if len(m) < 8:
+            continue
+        i, j = pycolmap.pair_id_to_image_pair(pid)
+        cv2.setRNGSeed(seed)
+        _, inl = cv2.findFundamentalMat(kps[i][m[:, 0]], kps[j][m[:, 1]], cv2.USAC_MAGSAC, max_error, 0.999, iterations)
+        out[f"{names[i]} {names[j]}"] = float(inl.sum()) / len(m) if inl is not None else 0.0
+    return out
+
+
+def screen_verified(
+    db_path: Path, *, min_inlier_ratio: float = MIN_INLIER_RATIO, prechecked: dict[str, float] | None = None, precheck_floor: float = 0.0
+) -> dict[str, dict]:
     """After `verify`: drop every two-view geometry whose inliers are fewer than `min_inlier_ratio`
     of the pair's matches (a dense matcher leaves enough chance inliers for a fundamental matrix
     on a pair that does not overlap). Returns, per matched pair "name0 name1", its matches,
-    inliers, whether it stays verified and why not."""
+    inliers, whether it stays verified and why not. `prechecked`: the pre-check's ratio of each
+    pair ("name0 name1"); those below `precheck_floor` were not sent to COLMAP's verification."""
     pycolmap = require_pycolmap()
+    prechecked = prechecked or {}
     out = {}
     with pycolmap.Database.open(db_path) as db:
         names = {im.image_id: im.name for im in db.read_all_images()}
@@ -167,8 +203,16 @@ def screen_verified(db_path: Path, *, min_inlier_ratio: float = MIN_INLIER_RATIO
             a, b = names[i], names[j]
             k = int(n_inliers.get(pid, 0))
             rec = {"matches": int(m), "inliers": k, "verified": False}
+            pre = prechecked.get(f"{a} {b}", prechecked.get(f"{b} {a}"))
+            if pre is not None:
+                rec["precheck_ratio"] = round(pre, 4)
             if m == 0:
                 rec["why"] = "no matches"
+            elif pre is not None and pre < precheck_floor:
+                rec["why"] = (
+                    f"pre-check: inlier ratio {pre:.3f} of a fundamental matrix (OpenCV MAGSAC++, 4 px) below "
+                    f"{precheck_floor:.3f} ({PRECHECK_FRACTION} x the floor): not sent to COLMAP's verification"
+                )
             elif k == 0:
                 rec["why"] = "COLMAP's two-view verification found no geometry"
             elif k < min_inlier_ratio * m:

@@ -373,8 +373,18 @@ def stage_verification(out: Path, images_dir: Path, names, kp: Keypoints, s: Set
     colmap.write_database(
         db, images_dir, names, kp.merged.keypoints, kp.merged.matches, camera=s.camera, intrinsics=intrinsics, sizes=kp.sizes, log=log
     )
-    colmap.verify(db, out / "pairs.txt", seed=s.seed, min_inlier_ratio=s.min_inlier_ratio)
-    verification = colmap.screen_verified(db, min_inlier_ratio=s.min_inlier_ratio)
+    # the pre-check: pairs far below the floor skip COLMAP's RANSAC (colmap.PRECHECK_FRACTION)
+    ratios = colmap.precheck(db, seed=s.seed) if s.min_inlier_ratio > 0 else {}
+    floor = colmap.PRECHECK_FRACTION * s.min_inlier_ratio
+    skip = {k for k, r in ratios.items() if r < floor}
+    pairs = [ln.split() for ln in (out / "pairs.txt").read_text().splitlines() if ln.strip()]
+    todo = out / "pairs_to_verify.txt"
+    write_pairs([(a, b) for a, b in pairs if f"{a} {b}" not in skip and f"{b} {a}" not in skip], todo)
+    colmap.verify(db, todo, seed=s.seed, min_inlier_ratio=s.min_inlier_ratio)
+    todo.unlink()
+    verification = colmap.screen_verified(db, min_inlier_ratio=s.min_inlier_ratio, prechecked=ratios, precheck_floor=floor)
+    if skip:
+        log(f"verification: {len(skip)} pair(s) with a fundamental-matrix inlier ratio below {floor:.3f} not sent to COLMAP (pre-check)")
     dropped = [k for k, v in verification.items() if v["why"].startswith("inlier ratio") and not v["verified"]]
     if dropped:
         log(f"verification: {len(dropped)} pair(s) below the inlier-ratio floor {s.min_inlier_ratio} dropped (summary.json lists them)")
