@@ -91,6 +91,7 @@ class Matcher:
         self.cache_dir = compile_cache.enable() if compilation_cache else None
         self.model = model
         self._apply, self.variables = functional(model)
+        self._graph = program_cache.graph_id(model)  # the graph the functions above took
         batched, _ = functional(model, batch_axis="pairs")
         self._apply_batch = jax.vmap(batched, in_axes=(None, 0, 0, 0, 0, 0, 0), axis_name="pairs")
         self._compiled: dict = {}
@@ -139,7 +140,7 @@ class Matcher:
                 fn, name = self._apply_batch, "Matcher.forward_batch"
             opts = xla_options.compiler_options()
             prog = program_cache.compiled(
-                name, fn, (self.variables, *args), model=self.model, compiler_options=opts, enabled=self.cache_dir is not None
+                name, fn, (self.variables, *args), graph=self._graph, compiler_options=opts, enabled=self.cache_dir is not None
             )
             self._compiled[key] = prog
             if log:

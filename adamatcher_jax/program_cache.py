@@ -88,16 +88,35 @@ def _spec(x) -> str:
     return f"{tuple(x.shape)}:{x.dtype}:{int(bool(getattr(x, 'weak_type', False)))}"
 
 
-def key(name: str, model, leaves, in_tree, compiler_options: dict | None) -> str:
-    """The file name (sha256) of the program `name` of `model` for these arguments."""
+def graph_id(model) -> str | None:
+    """sha256 of `model`'s graph (module classes, config, static fields; functions by name), or
+    None where a module class comes from outside this library and flax (not cached). Take it
+    when the function to cache takes the graph (`nnx.split`), so that a later change of the model
+    (`model.train()`, a new `cfg`) cannot file the old graph's program under the new graph."""
     from flax import nnx
 
+    if not library_model(model):
+        return None
+    return hashlib.sha256(_ADDRESS.sub("", repr(nnx.graphdef(model))).encode()).hexdigest()
+
+
+def _platform(leaves) -> str:
+    """The platform of the arguments' devices (committed arrays), else the default backend's."""
+    for x in leaves:
+        if isinstance(x, jax.Array):
+            return next(iter(x.devices())).platform
+    return jax.default_backend()
+
+
+def key(name: str, graph: str, leaves, in_tree, compiler_options: dict | None) -> str:
+    """The file name (sha256) of the program `name` of the graph `graph` (`graph_id`) for these
+    arguments."""
     parts = [
         name,
-        hashlib.sha256(_ADDRESS.sub("", repr(nnx.graphdef(model))).encode()).hexdigest(),
-        str(in_tree),
+        graph,
+        _ADDRESS.sub("", str(in_tree)),
         ",".join(_spec(x) for x in leaves),
-        jax.default_backend(),
+        _platform(leaves),
         repr(sorted((compiler_options or {}).items())),
         _versions(),
         source_hash(),
@@ -164,12 +183,13 @@ class Program:
         return getattr(self._compiled, name)
 
 
-def compiled(name: str, fn, args: tuple, *, model, compiler_options: dict | None = None, enabled: bool = True) -> Program:
+def compiled(name: str, fn, args: tuple, *, graph: str | None, compiler_options: dict | None = None, enabled: bool = True) -> Program:
     """`fn` (a pure function, not jitted) compiled for `args` (arrays or `jax.ShapeDtypeStruct`s,
     in any pytrees), its traced program read from or written to the program cache.
 
-    `name` names `fn` and every static setting it closes over besides `model`'s graph (e.g.
-    "Matcher.forward_batch"); `model` is the module whose graph `fn` runs."""
+    `name` names `fn` and every static setting it closes over besides the model's graph (e.g.
+    "Matcher.forward_batch"); `graph` is `graph_id` of the graph `fn` runs, taken when `fn` took
+    it (None: not cached)."""
     leaves, in_tree = jax.tree.flatten(args)
     folder = directory() if enabled else None
     opts = compiler_options or {}
@@ -177,15 +197,14 @@ def compiled(name: str, fn, args: tuple, *, model, compiler_options: dict | None
     def flat(*xs):
         return fn(*jax.tree.unflatten(in_tree, xs))
 
-    if folder is not None and library_model(model):
+    if folder is not None and graph is not None:
         _register_outputs()
-        path = folder / (key(name, model, leaves, in_tree, opts) + SUFFIX)
+        path = folder / (key(name, graph, leaves, in_tree, opts) + SUFFIX)
         exp, cached = _read(path), "read"
         if exp is None:
             try:
-                exp = jax.export.export(jax.jit(flat))(
-                    *[jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False)) for x in leaves]
-                )
+                specs = [jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False)) for x in leaves]
+                exp = jax.export.export(jax.jit(flat), platforms=(_platform(leaves),))(*specs)
                 data = exp.serialize()
             except Exception:  # noqa: BLE001 -- not exportable (a custom call, an output type): compile as usual
                 exp = None
@@ -193,6 +212,10 @@ def compiled(name: str, fn, args: tuple, *, model, compiler_options: dict | None
                 _write(path, data)
                 cached = "written"
         if exp is not None:
-            c = jax.jit(exp.call, compiler_options=opts or None).lower(*leaves).compile()
-            return Program(c, in_tree, cached)
+            try:
+                c = jax.jit(exp.call, compiler_options=opts or None).lower(*leaves).compile()
+            except Exception:  # noqa: BLE001 -- a program this process cannot call: trace it instead
+                pass
+            else:
+                return Program(c, in_tree, cached)
     return Program(jax.jit(flat, compiler_options=opts or None).lower(*leaves).compile(), in_tree, None)

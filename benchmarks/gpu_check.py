@@ -280,10 +280,14 @@ def forward_case(model, case: str, inputs, repeats: int, budget: float, max_batc
     def args(b):
         return [np.stack([x] * b) for x in (im0, im1, *kw)]
 
-    # batch 1's memory from the plain program (the vmapped one differs by its batch axis only; the
-    # extrapolated batch is checked on its own compiled program below), batch 2's from the vmapped
+    # batch 1's memory from the plain program where it is below batch 2's (the plain program
+    # evaluates each refinement canvas, the vmapped ones share one, so it can be larger: then the
+    # vmapped batch 1 is compiled as well); the extrapolated batch is checked on its own program
     compiled = {2: _compile(vm, variables, *args(2))[0]}
     mem = {1: _mem_bytes(c1), 2: _mem_bytes(compiled[2])}
+    if mem[1] and mem[2] and mem[1] >= mem[2]:
+        compiled[1] = _compile(vm, variables, *args(1))[0]
+        mem[1] = _mem_bytes(compiled[1])
     if not mem[1] or not mem[2]:
         res["largest_batch"] = None
         return res

@@ -5,6 +5,7 @@ file, a foreign module class and the opt-out fall back to tracing."""
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -90,7 +91,7 @@ def test_the_key_follows_what_tracing_reads(model, monkeypatch):
     leaves, tree = jax.tree.flatten((np.zeros((64, 96, 3), np.float32),))
 
     def key(m=model, name="f", leaves=leaves, opts=None):
-        return program_cache.key(name, m, leaves, tree, opts)
+        return program_cache.key(name, program_cache.graph_id(m), leaves, tree, opts)
 
     base = key()
     assert key() == base
@@ -112,14 +113,35 @@ def test_the_key_follows_what_tracing_reads(model, monkeypatch):
     assert key() == base
 
 
+def test_the_key_is_the_graph_the_matcher_took(model):
+    """A model changed after its matcher was made (`train()`, a new config) keeps its matcher's
+    programs under the graph that matcher traces, not under the model's new one."""
+    m = Matcher(model)
+    before = program_cache.graph_id(model)
+    model.train()
+    try:
+        assert program_cache.graph_id(model) != before and m._graph == before
+    finally:
+        model.eval()
+    assert program_cache.graph_id(model) == before
+
+
+def test_the_program_folder_follows_the_compilation_cache(monkeypatch):
+    monkeypatch.delenv("ADAMATCHER_JAX_NO_CACHE", raising=False)
+    folder = program_cache.directory()
+    assert folder is not None and folder.parent == Path(jax.config.jax_compilation_cache_dir) and folder.name == "programs"
+    monkeypatch.setenv("ADAMATCHER_JAX_NO_CACHE", "1")
+    assert program_cache.directory() is None
+
+
 def test_the_key_is_the_same_in_another_process(model):
     """Function objects in the graph's static fields print with their address: the key drops it."""
     leaves, tree = jax.tree.flatten((np.zeros((64, 96, 3), np.float32),))
-    here = program_cache.key("f", AdaMatcher(tiny(), rngs=nnx.Rngs(0)), leaves, tree, None)
+    here = program_cache.key("f", program_cache.graph_id(AdaMatcher(tiny(), rngs=nnx.Rngs(0))), leaves, tree, None)
     code = (
         "import jax, numpy as np; from flax import nnx; from adamatcher_jax import AdaMatcher, program_cache, tiny; "
         "leaves, tree = jax.tree.flatten((np.zeros((64, 96, 3), np.float32),)); "
-        "print(program_cache.key('f', AdaMatcher(tiny(), rngs=nnx.Rngs(0)), leaves, tree, None))"
+        "print(program_cache.key('f', program_cache.graph_id(AdaMatcher(tiny(), rngs=nnx.Rngs(0))), leaves, tree, None))"
     )
     env = dict(os.environ)  # the same JAX settings as this process (a test module sets the precision at import)
     precision = jax.config.jax_default_matmul_precision
@@ -154,7 +176,7 @@ def test_a_model_with_a_module_from_elsewhere_is_traced_as_usual(programs, pair)
     m = AdaMatcher(tiny(max_matches=64), rngs=nnx.Rngs(1))
     m.eval()
     m.extra = Foreign()
-    assert not program_cache.library_model(m)
+    assert not program_cache.library_model(m) and program_cache.graph_id(m) is None
     matcher = Matcher(m)
     matcher.match(*pair, resize=96)
     assert [p.cached for p in matcher._compiled.values()] == [None] and not programs.exists()

@@ -202,6 +202,7 @@ def test_mixed_folder_verifies_no_cross_scene_pair(tmp_path):
     # the pre-check removes nothing the floor would keep: each pair it skipped, verified by COLMAP
     # alone, stays below the floor
     pre = [k for k, v in s["verification"]["pairs"].items() if v["why"].startswith("pre-check")]
+    assert pre and s["verification"]["skipped_by_precheck"] == len(pre), "the pre-check skipped no pair here"
     assert all(old[k]["inliers"] < 0.15 * old[k]["matches"] for k in pre), [(k, old[k]) for k in pre]
 
 

@@ -162,7 +162,8 @@ PRECHECK_FRACTION = 0.5
 def precheck(db_path: Path, *, max_error: float = 4.0, iterations: int = 2000, seed: int = 0) -> dict[str, float]:
     """Per matched pair "name0 name1" of the database (at least 8 matches): the fraction of its
     raw matches that are inliers of a fundamental matrix fitted by OpenCV's MAGSAC++
-    (`cv2.USAC_MAGSAC`, `max_error` px, `iterations`, seeded)."""
+    (`cv2.USAC_MAGSAC`, `max_error` px, `iterations`, seeded). A pair OpenCV finds no model for
+    or fails on is left out (COLMAP's verification decides)."""
     import cv2
 
     pycolmap = require_pycolmap()
@@ -176,8 +177,12 @@ def precheck(db_path: Path, *, max_error: float = 4.0, iterations: int = 2000, s
             continue
         i, j = pycolmap.pair_id_to_image_pair(pid)
         cv2.setRNGSeed(seed)
-        _, inl = cv2.findFundamentalMat(kps[i][m[:, 0]], kps[j][m[:, 1]], cv2.USAC_MAGSAC, max_error, 0.999, iterations)
-        out[f"{names[i]} {names[j]}"] = float(inl.sum()) / len(m) if inl is not None else 0.0
+        try:
+            _, inl = cv2.findFundamentalMat(kps[i][m[:, 0]], kps[j][m[:, 1]], cv2.USAC_MAGSAC, max_error, 0.999, iterations)
+        except cv2.error:
+            continue
+        if inl is not None:
+            out[f"{names[i]} {names[j]}"] = float(inl.sum()) / len(m)
     return out
 
 

@@ -50,6 +50,7 @@ class CollectionMatcher:
         self._program_cache = bool(compilation_cache and compile_cache.enable())
         self.model, self.prepare = model, prepare
         graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+        self._graph = program_cache.graph_id(model)  # the graph the functions below take
         self.variables = (params, rest)
         self.devices = list(devices) if devices is not None else jax.local_devices()
         self._vars_on = {d: jax.device_put(self.variables, d) for d in self.devices}
@@ -200,7 +201,7 @@ class CollectionMatcher:
         if key not in self._compiled:
             t = time.perf_counter()
             self._compiled[key] = program_cache.compiled(
-                name, fn, args, model=self.model, compiler_options=xla_options.compiler_options(), enabled=self._program_cache
+                name, fn, args, graph=self._graph, compiler_options=xla_options.compiler_options(), enabled=self._program_cache
             )
             self.stats.compile_seconds += time.perf_counter() - t
         return self._compiled[key]

@@ -363,6 +363,7 @@ class Verified:
     pairs: dict[str, dict]  # "a b" -> matches, inliers, verified, why (summary.json["verification"]["pairs"])
     verified: int
     dropped_below_ratio: list[str]
+    skipped_by_precheck: int = 0  # pairs not sent to COLMAP's verification (colmap.precheck)
 
 
 def stage_verification(out: Path, images_dir: Path, names, kp: Keypoints, s: Settings, intrinsics, log) -> Verified:
@@ -380,15 +381,17 @@ def stage_verification(out: Path, images_dir: Path, names, kp: Keypoints, s: Set
     pairs = [ln.split() for ln in (out / "pairs.txt").read_text().splitlines() if ln.strip()]
     todo = out / "pairs_to_verify.txt"
     write_pairs([(a, b) for a, b in pairs if f"{a} {b}" not in skip and f"{b} {a}" not in skip], todo)
-    colmap.verify(db, todo, seed=s.seed, min_inlier_ratio=s.min_inlier_ratio)
-    todo.unlink()
+    try:
+        colmap.verify(db, todo, seed=s.seed, min_inlier_ratio=s.min_inlier_ratio)
+    finally:
+        todo.unlink(missing_ok=True)
     verification = colmap.screen_verified(db, min_inlier_ratio=s.min_inlier_ratio, prechecked=ratios, precheck_floor=floor)
     if skip:
         log(f"verification: {len(skip)} pair(s) with a fundamental-matrix inlier ratio below {floor:.3f} not sent to COLMAP (pre-check)")
     dropped = [k for k, v in verification.items() if v["why"].startswith("inlier ratio") and not v["verified"]]
     if dropped:
         log(f"verification: {len(dropped)} pair(s) below the inlier-ratio floor {s.min_inlier_ratio} dropped (summary.json lists them)")
-    return Verified(db, verification, sum(v["verified"] for v in verification.values()), dropped)
+    return Verified(db, verification, sum(v["verified"] for v in verification.values()), dropped, len(skip))
 
 
 @dataclass
@@ -517,7 +520,12 @@ def reconstruct(images_dir, out_dir, settings: Settings | None = None, *, overwr
         "pairs": len(pairs),
         "pairs_verified": ver.verified,
         "screening": screening,
-        "verification": {"min_inlier_ratio": s.min_inlier_ratio, "dropped_below_ratio": len(ver.dropped_below_ratio), "pairs": ver.pairs},
+        "verification": {
+            "min_inlier_ratio": s.min_inlier_ratio,
+            "dropped_below_ratio": len(ver.dropped_below_ratio),
+            "skipped_by_precheck": ver.skipped_by_precheck,
+            "pairs": ver.pairs,
+        },
         "registered": stats["registered"],
         "unregistered": sorted(set(names) - set(colmap.cameras(mapped.rec) if mapped.rec is not None else {})),
         "models": mapped.models,
