@@ -14,14 +14,17 @@ file existed (tested bit for bit).
   (`ADAMATCHER_JAX_NO_CACHE=1`, `--no-cache`, `compilation_cache=False`). At most `KEEP` files
   (the oldest go first).
 * Key: the function's name and static settings, `repr` of the model's graph (module classes,
-  config, static fields; functions by name), the arguments' tree, shapes, dtypes and weak types, the platform, the
-  compile options, the versions of jax, jaxlib and flax, a hash of this library's source files,
-  and the settings that tracing reads (`XLA_FLAGS`, the library's `ADAMATCHER_JAX_*` switches,
-  JAX's x64 / matmul-precision / PRNG configuration).
+  config, static fields; functions by name), the arguments' tree, shapes, dtypes and weak types,
+  the platform of their devices, the compile options, the versions of jax, jaxlib and flax, a
+  hash of this library's source files, and the settings that tracing reads (`XLA_FLAGS`, the
+  library's `ADAMATCHER_JAX_*` switches, JAX's x64 / matmul-precision / PRNG configuration).
 * Only models built from this library's and flax's modules are cached: a module class from
   elsewhere brings code that the key does not cover, and such a model is traced as usual.
 * A file that cannot be read (truncated, another jax version's format) is traced again and
-  rewritten; a program `jax.export` cannot serialise is compiled the usual way.
+  rewritten; a program `jax.export` cannot serialise, or this process cannot call (another
+  platform), is compiled the usual way.
+* Not in the key: library functions replaced at run time (monkeypatching) and the code of a
+  function stored in a static field (its name is): turn the cache off while doing either.
 """
 
 from __future__ import annotations
