@@ -146,9 +146,7 @@ def _register_outputs():
 def _read(path: Path):
     try:
         return jax.export.deserialize(bytearray(path.read_bytes()))
-    except FileNotFoundError:
-        return None
-    except Exception:  # noqa: BLE001 -- truncated or foreign file: trace again, rewrite it
+    except Exception:  # noqa: BLE001 -- missing, truncated or foreign file: trace again, (re)write it
         return None
 
 
