@@ -187,6 +187,41 @@ def load_pair(name):
     return {k: z[k] for k in z.files}
 
 
+def official_matches(z):
+    """The official match list of fixture `z` as (cells in image 0, cells in image 1)."""
+    c0 = np.concatenate([z["out.i_ids1_l1"], z["out.j_ids0_l1"]])
+    c1 = np.concatenate([z["out.j_ids1_l1"], z["out.i_ids0_l1"]])
+    return c0, c1
+
+
+def assert_matches_official(out, z, *, kpt_atol: float, prob_atol: float):
+    """Our matches `out` (one pair) against the official ones of fixture `z`: every official match
+    outside an ambiguous row (a row whose top scores tie) is ours, ours has no other match but from
+    such rows, and the matched keypoints, confidences and stds agree (`kpt_atol`, `prob_atol`, 1e-4)."""
+    oc0, oc1 = official_matches(z)
+    amb = z["out.match_in_ambiguous_row"]
+    v = np.asarray(out.valid)
+    assert not bool(out.truncated)
+    ours = {(a, b): i for i, (a, b) in enumerate(zip(np.asarray(out.cell0)[v], np.asarray(out.cell1)[v]))}
+    theirs = {(a, b): i for i, (a, b) in enumerate(zip(oc0, oc1))}
+    firm = {k for k, i in theirs.items() if not amb[i]}
+    assert firm <= set(ours), f"{len(firm - set(ours))} official matches missing"
+    # every extra match of ours must come from a tie row (same query cell as an ambiguous official match)
+    extra = set(ours) - set(theirs)
+    assert len(extra) <= int(amb.sum())
+    assert abs(len(ours) - len(theirs)) <= int(amb.sum())
+    k0, k1 = np.asarray(out.keypoints0)[v], np.asarray(out.keypoints1)[v]
+    conf, std = np.asarray(out.confidence)[v], np.asarray(out.std)[v]
+    std_ref = np.concatenate([z["out.std0"], z["out.std1"]]).astype(np.float32)
+    idx_o = np.array([theirs[k] for k in firm])
+    idx_u = np.array([ours[k] for k in firm])
+    np.testing.assert_allclose(k0[idx_u], z["out.mkpts0_f"][idx_o].astype(np.float32), atol=kpt_atol)
+    np.testing.assert_allclose(k1[idx_u], z["out.mkpts1_f"][idx_o].astype(np.float32), atol=kpt_atol)
+    np.testing.assert_allclose(conf[idx_u], z["out.scores"][idx_o], atol=prob_atol)
+    np.testing.assert_allclose(std[idx_u], std_ref[idx_o], atol=1e-4)
+    assert np.isfinite(k0).all() and np.isfinite(k1).all()
+
+
 def pair_inputs(z):
     im0 = z["input.image0_rgb_u8"].astype(np.float32) / 255
     im1 = z["input.image1_rgb_u8"].astype(np.float32) / 255

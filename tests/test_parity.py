@@ -13,7 +13,7 @@ from adamatcher_jax.api import functional
 from adamatcher_jax.matching import refinement as R
 from adamatcher_jax.nn.fine import FinePair
 
-from .conftest import PAIRS, load_pair, pair_inputs
+from .conftest import PAIRS, assert_matches_official, load_pair, official_matches, pair_inputs
 
 FEAT_RTOL = 1e-5
 PROB_ATOL = 1e-3
@@ -137,36 +137,9 @@ def test_discrete_decisions(run):
     assert int(R.window_size(out.scale)) == int(np.floor(5 * np.float64(z["out.scales"][0])))
 
 
-def official_matches(z):
-    c0 = np.concatenate([z["out.i_ids1_l1"], z["out.j_ids0_l1"]])
-    c1 = np.concatenate([z["out.j_ids1_l1"], z["out.i_ids0_l1"]])
-    return c0, c1
-
-
 def test_match_set_and_keypoints(run):
     z, out, it = run
-    oc0, oc1 = official_matches(z)
-    amb = z["out.match_in_ambiguous_row"]
-    v = np.asarray(out.valid)
-    assert not bool(out.truncated)
-    ours = {(a, b): i for i, (a, b) in enumerate(zip(np.asarray(out.cell0)[v], np.asarray(out.cell1)[v]))}
-    theirs = {(a, b): i for i, (a, b) in enumerate(zip(oc0, oc1))}
-    firm = {k for k, i in theirs.items() if not amb[i]}
-    assert firm <= set(ours), f"{len(firm - set(ours))} official matches missing"
-    # every extra match of ours must come from a tie row (same query cell as an ambiguous official match)
-    extra = set(ours) - set(theirs)
-    assert len(extra) <= int(amb.sum())
-    assert abs(len(ours) - len(theirs)) <= int(amb.sum())
-    k0, k1 = np.asarray(out.keypoints0)[v], np.asarray(out.keypoints1)[v]
-    conf, std = np.asarray(out.confidence)[v], np.asarray(out.std)[v]
-    std_ref = np.concatenate([z["out.std0"], z["out.std1"]]).astype(np.float32)
-    idx_o = np.array([theirs[k] for k in firm])
-    idx_u = np.array([ours[k] for k in firm])
-    np.testing.assert_allclose(k0[idx_u], z["out.mkpts0_f"][idx_o].astype(np.float32), atol=KPT_ATOL)
-    np.testing.assert_allclose(k1[idx_u], z["out.mkpts1_f"][idx_o].astype(np.float32), atol=KPT_ATOL)
-    np.testing.assert_allclose(conf[idx_u], z["out.scores"][idx_o], atol=PROB_ATOL)
-    np.testing.assert_allclose(std[idx_u], std_ref[idx_o], atol=1e-4)
-    assert np.isfinite(k0).all() and np.isfinite(k1).all()
+    assert_matches_official(out, z, kpt_atol=KPT_ATOL, prob_atol=PROB_ATOL)
 
 
 @pytest.mark.parametrize("short", [True, False], ids=["inference_form", "training_form"])

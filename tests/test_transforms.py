@@ -13,7 +13,7 @@ from adamatcher_jax.api import functional
 from adamatcher_jax.config import tiny
 from adamatcher_jax.nn.model import AdaMatcher
 
-from .conftest import load_pair, pair_inputs
+from .conftest import assert_matches_official, load_pair, pair_inputs
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +117,7 @@ def test_no_retrace_for_same_shapes(tiny_model):
         traces.append(1)
         return apply(v, a, b)
 
-    f = jax.jit(counted)
+    f = xla_options.jit(counted)  # with the compile options of `jitted`: the same cache keys
     for seed in range(3):
         jax.block_until_ready(f(var, *_images(seed)))
     assert len(traces) == 1
@@ -147,11 +147,11 @@ def test_gradients_finite_tiny(tiny_model):
 @pytest.mark.slow
 def test_refined_keypoints_carry_gradients(official_model):
     """With the fixture weights (pair d has 191 matches), the refined side of every valid match
-    has a finite, non-zero gradient with respect to the fine head and the input image."""
+    has a finite, non-zero gradient with respect to the fine head and the input image, and the
+    differentiable path computes the official matches (as inference does, tests/test_parity.py)."""
     z = load_pair("tiny_full_128x160")
     im0, im1, _ = pair_inputs(z)
     apply, (params, rest) = functional(official_model, differentiable=True)
-    infer, _ = functional(official_model)
 
     def refined(p, a):
         out = apply((p, rest), a, im1)
@@ -159,8 +159,7 @@ def test_refined_keypoints_carry_gradients(official_model):
         return jnp.sum(jnp.where(out.valid[:, None], kp, 0.0)), out
 
     (val, out), (gp, gi) = xla_options.jit(jax.value_and_grad(refined, argnums=(0, 1), has_aux=True))(params, jnp.asarray(im0))
-    ref = xla_options.jit(infer)((params, rest), im0, im1)
-    _assert_same_matches_any_slot_order(out, ref, atol=1e-3)  # the differentiable path computes the same matches
+    assert_matches_official(out, z, kpt_atol=5e-4, prob_atol=1e-3)  # test_parity.py's tolerances
     assert int(out.valid.sum()) == 191
     head = gp["fine_module"]["heatmap_conv_3"]["kernel"][...]
     assert np.isfinite(np.asarray(head)).all() and np.abs(np.asarray(head)).max() > 0
