@@ -1,6 +1,7 @@
 """Multi-view reconstruction: pairs, keypoint merging into tracks, matching with features once per
 image, COLMAP through pycolmap, hloc's files, the report, bad input, resume, two processes."""
 
+import hashlib
 import json
 import os
 import re
@@ -102,6 +103,55 @@ def test_merging_does_not_chain_and_keeps_pairs_one_to_one():
     assert len(m) == 1 and np.allclose(merged.keypoints["B"][m[0, 1]], [80, 80]) and merged.scores[("A", "B")][0] == np.float32(0.9)
 
 
+def _merge_by_brute_force(pairs, radius):
+    """The merge rule of `merge_keypoints` written plainly (every founded keypoint searched)."""
+    obs = {}
+    for p_i, pm in enumerate(pairs):
+        for side, (name, kps) in enumerate(((pm.name0, pm.keypoints0), (pm.name1, pm.keypoints1))):
+            obs.setdefault(name, []).extend((-float(c), p_i, side, j, kps[j].astype(np.float64)) for j, c in enumerate(pm.confidence))
+    keypoints, ids = {}, {}
+    for name, items in obs.items():
+        seeds = []
+        for _, p_i, side, j, x in sorted(items, key=lambda t: t[:4]):
+            d = [float(np.sum((s - x) ** 2)) for s in seeds]
+            k = int(np.argmin(d)) if d and min(d) <= radius**2 else -1
+            if k < 0:
+                k = len(seeds)
+                seeds.append(x)
+            ids[(p_i, side, j)] = k
+        keypoints[name] = np.asarray(seeds, np.float32).reshape(-1, 2)
+    matches = {}
+    for p_i, pm in enumerate(pairs):
+        used0, used1, m = set(), set(), []
+        for j in sorted(range(len(pm.confidence)), key=lambda j: (-float(pm.confidence[j]), j)):
+            a, b = ids[(p_i, 0, j)], ids[(p_i, 1, j)]
+            if a not in used0 and b not in used1:
+                used0.add(a)
+                used1.add(b)
+                m.append((a, b))
+        matches[(pm.name0, pm.name1)] = np.asarray(m, np.int64).reshape(-1, 2)
+    return keypoints, matches
+
+
+def test_merging_equals_the_rule_written_plainly():
+    """On random points (no exact distance ties), radius 2 px and 0.7 px: the same keypoints in
+    the same order and the same one-to-one matches as the plain rule."""
+    rng = np.random.default_rng(1)
+    pairs = []
+    for a, b in (("A", "B"), ("A", "C"), ("B", "C"), ("C", "A")):
+        n = int(rng.integers(50, 150))
+        k0, k1 = (rng.uniform(0, 40, (n, 2)).astype(np.float32) for _ in range(2))
+        pairs.append(PairMatches(a, b, k0, k1, rng.uniform(0, 1, n).astype(np.float32)))
+    for radius in (2.0, 0.7):
+        merged = merge_keypoints(pairs, radius=radius)
+        keypoints, matches = _merge_by_brute_force(pairs, radius)
+        assert merged.keypoints.keys() == keypoints.keys() and merged.matches.keys() == matches.keys()
+        for v in keypoints:
+            np.testing.assert_array_equal(merged.keypoints[v], keypoints[v])
+        for k in matches:
+            np.testing.assert_array_equal(merged.matches[k], matches[k])
+
+
 # ------------------------------------------------------------------ hloc files
 def test_hloc_files_read_back_with_h5py_only(tmp_path):
     import h5py
@@ -197,7 +247,11 @@ def test_small_reconstruction_registers_every_image_with_small_rotation_errors(s
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     gt = evaluate.poses_from_relative(STRECHA / "pairs.json", "fountain-P11")
     err = evaluate.pose_errors(colmap.cameras(rec), {n: gt[n] for n in ["0002.jpg", "0003.jpg", "0004.jpg", "0005.jpg"]})
-    assert err["registered"] == 4 and err["rotation_error_deg"]["max"] < 3.0 and err["centre_error_fraction"]["max"] < 0.05
+    # (1.57 deg max on 2026-12-25, the same on every run alone; the message says what a run that
+    # differs matched, for comparison)
+    what = {k: summary[k] for k in ("pairs_verified", "points3D", "matches_per_pair", "keypoints_per_image")}
+    what["matches.h5 sha1"] = hashlib.sha1((out / "matches.h5").read_bytes()).hexdigest()[:12]
+    assert err["registered"] == 4 and err["rotation_error_deg"]["max"] < 3.0 and err["centre_error_fraction"]["max"] < 0.05, (err, what)
     for f in ("database.db", "pairs.txt", "points.ply", "features.h5", "matches.h5", "summary.json", "reconstruction.png", "run.json"):
         assert (out / f).stat().st_size > 0, f
     assert cv2.imread(str(out / "reconstruction.png")).shape[1] >= 800

@@ -61,29 +61,37 @@ def merge_keypoints(pairs: list[PairMatches], radius: float | dict[str, float] =
         r = radius[name] if isinstance(radius, dict) else radius
         pts = np.concatenate([k for _, _, k, _ in parts]).astype(np.float64)
         conf = np.concatenate([c for _, _, _, c in parts]).astype(np.float64)
-        order = np.lexsort((np.arange(len(conf)), -conf))  # confidence descending, stable
-        ids = np.empty(len(conf), np.int64)
-        seeds: list[np.ndarray] = []
+        order = np.lexsort((np.arange(len(conf)), -conf)).tolist()  # confidence descending, stable
+        # plain Python floats and ints in the loop (float64 arithmetic, as numpy's scalars, but
+        # faster than indexing arrays per point)
+        xs, ys = pts[:, 0].tolist(), pts[:, 1].tolist()
+        cells = np.floor(pts / max(r, 1e-9)).astype(np.int64)
+        cxs, cys = cells[:, 0].tolist(), cells[:, 1].tolist()
+        cf = conf.tolist()
+        ids = [0] * len(cf)
+        seed_x: list[float] = []
+        seed_y: list[float] = []
         seed_conf: list[float] = []
         grid: dict[tuple[int, int], list[int]] = {}
-        cell = pts / max(r, 1e-9)
         r2 = r * r
         for i in order:
-            cx, cy = int(np.floor(cell[i, 0])), int(np.floor(cell[i, 1]))
+            x, y, cx, cy = xs[i], ys[i], cxs[i], cys[i]
             best, best_d = -1, r2
             for dx in (-1, 0, 1):
                 for dy in (-1, 0, 1):
                     for k in grid.get((cx + dx, cy + dy), ()):
-                        d = (seeds[k][0] - pts[i, 0]) ** 2 + (seeds[k][1] - pts[i, 1]) ** 2
+                        d = (seed_x[k] - x) ** 2 + (seed_y[k] - y) ** 2
                         if d <= best_d:
                             best, best_d = k, d
             if best < 0:
-                best = len(seeds)
-                seeds.append(pts[i])
-                seed_conf.append(conf[i])
+                best = len(seed_x)
+                seed_x.append(x)
+                seed_y.append(y)
+                seed_conf.append(cf[i])
                 grid.setdefault((cx, cy), []).append(best)
             ids[i] = best
-        keypoints[name] = np.asarray(seeds, np.float32).reshape(-1, 2)
+        ids = np.asarray(ids, np.int64)
+        keypoints[name] = np.stack([seed_x, seed_y], -1).astype(np.float32).reshape(-1, 2)
         kp_scores[name] = np.asarray(seed_conf, np.float32)
         start = 0
         for p_i, side, kps, _ in parts:
@@ -102,13 +110,14 @@ def merge_keypoints(pairs: list[PairMatches], radius: float | dict[str, float] =
 
 def _one_to_one(a: np.ndarray, b: np.ndarray, c: np.ndarray):
     """Keypoint index pairs, each keypoint used once per side, the most confident kept."""
-    order = np.lexsort((np.arange(len(c)), -c))
+    order = np.lexsort((np.arange(len(c)), -c)).tolist()
+    al, bl = np.asarray(a).tolist(), np.asarray(b).tolist()
     used_a, used_b, keep = set(), set(), []
     for i in order:
-        if a[i] in used_a or b[i] in used_b:
+        if al[i] in used_a or bl[i] in used_b:
             continue
-        used_a.add(int(a[i]))
-        used_b.add(int(b[i]))
+        used_a.add(al[i])
+        used_b.add(bl[i])
         keep.append(i)
     keep = np.asarray(keep, np.int64)
     return np.stack([a[keep], b[keep]], -1).reshape(-1, 2).astype(np.int64), c[keep].astype(np.float32)
