@@ -6,7 +6,8 @@ the camera poses against the ground truth.
 
 Methods: `ours` = `adamatcher-jax reconstruct` with the model (default: the bundled one) at its
 default settings; `ours-covisible:K` = the same with `--pairs covisible:K` (co-visibility
-screening); `ours-global` = with `--mapper global`; `sift` = the same command with `--sift` (OpenCV SIFT through this library's glue);
+screening); `ours-global` = with `--mapper global`; `ours-rR` = with `--merge-radius R` (combinable:
+`ours-r0.5-global`); `sift` = the same command with `--sift` (OpenCV SIFT through this library's glue);
 `colmap` = COLMAP's own pipeline through pycolmap (SIFT extraction, exhaustive matching with its
 verification, incremental mapping), what a user would run instead. Ground truth: absolute poses by
 chaining the consecutive pairs' `T_0to1` of `shared/data/pose/strecha/pairs.json`. Scores
@@ -82,6 +83,27 @@ def verified_pairs(db_path: Path) -> list[tuple[str, str]]:
         return [tuple(names[i] for i in pycolmap.pair_id_to_image_pair(pid)) for pid, k in zip(ids, counts) if k > 0]
 
 
+def method_settings(method: str, weights: str | None, resize: int) -> Settings:
+    """The reconstruction settings of a method name other than "colmap": "ours" or "sift", then
+    options joined by "-": covisible:K (screening), global (the mapper), rR (merge radius R), e.g.
+    ours-r0.5-global."""
+    base, *opts = method.split("-")
+    if base not in ("ours", "sift"):
+        raise ValueError(f"unknown method {method!r}: ours[-OPTION...], sift[-OPTION...] or colmap")
+    for o in opts:
+        if not (o.startswith("covisible") or o == "global" or (o[:1] == "r" and o[1:].replace(".", "", 1).isdigit())):
+            raise ValueError(f"method {method!r}: unknown option {o!r} (covisible:K, global, rR)")
+    sift = base == "sift"
+    return Settings(
+        weights=weights,
+        resize=resize,
+        sift=sift,
+        merge_radius=next((float(o[1:]) for o in opts if o[:1] == "r"), 1.0 if sift else Settings.merge_radius),
+        pairs=next((o for o in opts if o.startswith("covisible")), "exhaustive"),
+        mapper="global" if "global" in opts else "incremental",
+    )
+
+
 def run(scene: str, method: str, out: Path, a) -> dict:
     import pycolmap
 
@@ -98,11 +120,7 @@ def run(scene: str, method: str, out: Path, a) -> dict:
         match_s, map_s = r["matching"], r["mapping"]
         n_pairs = sum(len(g) for g in gts.values()) * (sum(len(g) for g in gts.values()) - 1) // 2
     else:
-        opts = method.split("-")[1:]  # ours-covisible:K, ours-global, ours-covisible:K-global
-        pairs = next((o for o in opts if o.startswith("covisible")), "exhaustive")
-        mapper = "global" if "global" in opts else "incremental"
-        sift = method.startswith("sift")
-        s = Settings(weights=a.weights, resize=a.resize, sift=sift, merge_radius=1.0 if sift else 2.0, pairs=pairs, mapper=mapper)
+        s = method_settings(method, a.weights, a.resize)
         try:
             summary = reconstruct(images, d, s, log=lambda m: None, progress=False)
         except Exception as e:  # a reconstruction that registers nothing is a result here

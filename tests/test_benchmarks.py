@@ -269,6 +269,19 @@ def test_reconstruction_benchmark_scores_both_sift_pipelines(tmp_path, monkeypat
     assert "| fountain-P11+Herz-Jesus-P8 (fountain-P11) | sift | 10 / 10 |" in mod.table(mixed)
 
 
+def test_reconstruction_benchmark_method_names():
+    """benchmarks/reconstruction.py's method names give the settings they say; unknown ones are refused."""
+    mod = _load("reconstruction")
+    s = mod.method_settings("ours-r0.5-global", None, 640)
+    assert (s.merge_radius, s.mapper, s.pairs, s.sift) == (0.5, "global", "exhaustive", False)
+    s = mod.method_settings("ours-covisible:4", "w.npz", 320)
+    assert (s.merge_radius, s.mapper, s.pairs, s.weights, s.resize) == (2.0, "incremental", "covisible:4", "w.npz", 320)
+    assert mod.method_settings("sift", None, 640).merge_radius == 1.0 and mod.method_settings("sift", None, 640).sift
+    for bad in ("ours-fast", "mine", "ours-rx"):
+        with pytest.raises(ValueError, match="unknown"):
+            mod.method_settings(bad, None, 640)
+
+
 def test_localization_benchmark_localises_held_out_photos_with_sift(tmp_path):
     """benchmarks/localization.py with SIFT on Herz-Jesus-P8 (eight images: six reconstructed, two
     held out): both held-out photos localised with small errors against the ground truth; JSON

@@ -150,19 +150,24 @@ MIN_INLIER_RATIO = 0.15
 
 
 # The pre-check before COLMAP's verification (`precheck`): pairs whose fundamental-matrix inlier
-# ratio (OpenCV's MAGSAC++, the verification's 4 px) is below half the floor skip COLMAP's
-# RANSAC, which runs all its trials on a pair that does not overlap. Measured on the mixed
-# fountain-P11 + Herz-Jesus-P8 folder (bundled model, 640 px, 171 pairs; docs/RECONSTRUCTION.md):
-# 0.8 s for every pair against 25 s for COLMAP's verification; the 88 cross-scene pairs 0.05-0.097
-# (COLMAP's own ratios up to 0.108), the same-scene pairs that pass the floor 0.111 and above, so
-# half the floor (0.075) skips 54 cross-scene pairs and no same-scene one.
-PRECHECK_FRACTION = 0.5
+# ratio (OpenCV's USAC, the verification's 4 px) is below 0.8 x the floor skip COLMAP's RANSAC,
+# which runs all its trials on a pair that does not overlap. Measured on the mixed
+# fountain-P11 + Herz-Jesus-P8 folder (bundled model, 640 px, merge radius 0.5, 171 pairs;
+# docs/RECONSTRUCTION.md, 2026-12-25): OpenCV's ratios follow COLMAP's (correlation 0.99, mean
+# difference 0.016); the 88 cross-scene pairs reach at most 0.109, the same-scene pairs that COLMAP
+# verifies above the floor 0.160 and above (Herz-Jesus-P8 alone: 0.149, fountain-P11 0.165,
+# entry-P10 0.210), so 0.8 x the floor (0.12) skips every cross-scene pair and no pair the floor
+# keeps: COLMAP then verifies 81 instead of 123 pairs, 10.8 instead of 22.8 s, with the same 75
+# verified pairs and inliers. Of OpenCV's estimators USAC_DEFAULT separated best (2.7 s for the 171
+# pairs): MAGSAC++ at 2000 iterations (1.0 s) let the two groups touch (0.101 / 0.101), at 10000
+# (2.8 s) 0.114 / 0.131, USAC_ACCURATE 0.107 / 0.146.
+PRECHECK_FRACTION = 0.8
 
 
 def precheck(db_path: Path, *, max_error: float = 4.0, iterations: int = 2000, seed: int = 0) -> dict[str, float]:
     """Per matched pair "name0 name1" of the database (at least 8 matches): the fraction of its
-    raw matches that are inliers of a fundamental matrix fitted by OpenCV's MAGSAC++
-    (`cv2.USAC_MAGSAC`, `max_error` px, `iterations`, seeded). A pair OpenCV finds no model for
+    raw matches that are inliers of a fundamental matrix fitted by OpenCV's USAC
+    (`cv2.USAC_DEFAULT`, `max_error` px, `iterations`, seeded). A pair OpenCV finds no model for
     or fails on is left out (COLMAP's verification decides)."""
     import cv2
 
@@ -178,7 +183,7 @@ def precheck(db_path: Path, *, max_error: float = 4.0, iterations: int = 2000, s
         i, j = pycolmap.pair_id_to_image_pair(pid)
         cv2.setRNGSeed(seed)
         try:
-            _, inl = cv2.findFundamentalMat(kps[i][m[:, 0]], kps[j][m[:, 1]], cv2.USAC_MAGSAC, max_error, 0.999, iterations)
+            _, inl = cv2.findFundamentalMat(kps[i][m[:, 0]], kps[j][m[:, 1]], cv2.USAC_DEFAULT, max_error, 0.999, iterations)
         except cv2.error:
             continue
         if inl is not None:
@@ -215,7 +220,7 @@ def screen_verified(
                 rec["why"] = "no matches"
             elif pre is not None and pre < precheck_floor:
                 rec["why"] = (
-                    f"pre-check: inlier ratio {pre:.3f} of a fundamental matrix (OpenCV MAGSAC++, 4 px) below "
+                    f"pre-check: inlier ratio {pre:.3f} of a fundamental matrix (OpenCV USAC, 4 px) below "
                     f"{precheck_floor:.3f} ({PRECHECK_FRACTION} x the floor): not sent to COLMAP's verification"
                 )
             elif k == 0:
