@@ -537,7 +537,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--intrinsics", help="known intrinsics: a 3x3 K for all images, or lines 'NAME fx fy cx cy'")
     r.add_argument("--batch", type=_positive("--batch"), default=1, help="pairs per matching call (vmap)")
     r.add_argument("--sift", action="store_true", help="OpenCV SIFT matches through the same glue instead of the model")
-    r.add_argument("--merge-radius", type=float, default=None, help="keypoint merge radius (model-input px; SIFT: original px)")
+    r.add_argument(
+        "--merge-radius",
+        type=float,
+        default=None,
+        help="keypoint merge radius (model-input px, default 2; SIFT: original px, default 1); "
+        "0.5 with --mapper global is more accurate on exhaustive pairs of 8 or more images (docs/RECONSTRUCTION.md)",
+    )
     r.add_argument("--no-ply", action="store_true", help="do not write points.ply")
     r.add_argument("--overwrite", action="store_true", help="replace the reconstruction files in OUT_DIR")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")

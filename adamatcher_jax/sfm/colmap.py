@@ -152,15 +152,17 @@ MIN_INLIER_RATIO = 0.15
 # The pre-check before COLMAP's verification (`precheck`): pairs whose fundamental-matrix inlier
 # ratio (OpenCV's USAC, the verification's 4 px) is below 0.8 x the floor skip COLMAP's RANSAC,
 # which runs all its trials on a pair that does not overlap. Measured on the mixed
-# fountain-P11 + Herz-Jesus-P8 folder (bundled model, 640 px, merge radius 0.5, 171 pairs;
-# docs/RECONSTRUCTION.md, 2026-12-25): OpenCV's ratios follow COLMAP's (correlation 0.99, mean
-# difference 0.016); the 88 cross-scene pairs reach at most 0.109, the same-scene pairs that COLMAP
-# verifies above the floor 0.160 and above (Herz-Jesus-P8 alone: 0.149, fountain-P11 0.165,
-# entry-P10 0.210), so 0.8 x the floor (0.12) skips every cross-scene pair and no pair the floor
-# keeps: COLMAP then verifies 81 instead of 123 pairs, 10.8 instead of 22.8 s, with the same 75
-# verified pairs and inliers. Of OpenCV's estimators USAC_DEFAULT separated best (2.7 s for the 171
-# pairs): MAGSAC++ at 2000 iterations (1.0 s) let the two groups touch (0.101 / 0.101), at 10000
-# (2.8 s) 0.114 / 0.131, USAC_ACCURATE 0.107 / 0.146.
+# fountain-P11 + Herz-Jesus-P8 folder (bundled model, 640 px, 171 pairs; docs/RECONSTRUCTION.md,
+# 2026-12-25): OpenCV's ratios follow COLMAP's (correlation 0.99, mean difference 0.017). At the
+# default merge radius the 88 cross-scene pairs reach at most 0.121 and the pairs COLMAP verifies
+# alone (every pair sent to it) 0.143 and above: 0.8 x the floor (0.12) skips 90 pairs, none of
+# those; with merge radius 0.5, 0.109 against 0.160, and COLMAP verifies 81 instead of 123 pairs
+# (the old pre-check, MAGSAC++ below half the floor), 10.8 instead of 22.8 s, with the same 75
+# verified pairs and inliers. Single scenes: the verified pairs' ratios start at 0.149
+# (Herz-Jesus-P8), 0.165 (fountain-P11), 0.210 (entry-P10). Of OpenCV's estimators USAC_DEFAULT
+# separated best (2.3-2.7 s for the 171 pairs): MAGSAC++ at 2000 iterations (1.0 s) let the two
+# groups touch (0.101 / 0.101 at radius 0.5), at 10000 (2.8 s) 0.114 / 0.131, USAC_ACCURATE
+# 0.107 / 0.146.
 PRECHECK_FRACTION = 0.8
 
 
