@@ -237,6 +237,29 @@ def small(tmp_path_factory):
     return images, tmp / "out", summary, lines
 
 
+def test_the_incremental_mapper_runs_in_one_thread(tmp_path, monkeypatch):
+    """`colmap.map_images` gives COLMAP's incremental mapper one thread (in two, the same database
+    and seed sometimes gave another model on a busy machine: the small reconstruction below once
+    reached 3.26 degrees instead of 1.57) and its seed; the global pipeline one thread per core."""
+    from adamatcher_jax.sfm import colmap
+
+    seen = {}
+
+    def incremental(db, images, out, options):
+        seen["incremental"] = (options.num_threads, options.random_seed)
+        return {}
+
+    def global_mapping(db, images, out, options):
+        seen["global"] = options.num_threads
+        return {}
+
+    monkeypatch.setattr(pycolmap, "incremental_mapping", incremental)
+    monkeypatch.setattr(pycolmap, "global_mapping", global_mapping)
+    assert colmap.map_images(tmp_path / "database.db", tmp_path, tmp_path / "sparse", seed=7) == (None, 0)
+    colmap.map_images(tmp_path / "database.db", tmp_path, tmp_path / "sparse", mapper="global")
+    assert seen == {"incremental": (1, 7), "global": min(os.cpu_count() or 1, 16)}, seen
+
+
 def test_small_reconstruction_registers_every_image_with_small_rotation_errors(small):
     images, out, summary, lines = small
     assert summary["images_in"] == 4 and summary["registered"] == 4 and summary["points3D"] > 100
@@ -247,11 +270,12 @@ def test_small_reconstruction_registers_every_image_with_small_rotation_errors(s
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     gt = evaluate.poses_from_relative(STRECHA / "pairs.json", "fountain-P11")
     err = evaluate.pose_errors(colmap.cameras(rec), {n: gt[n] for n in ["0002.jpg", "0003.jpg", "0004.jpg", "0005.jpg"]})
-    # (1.57 deg max on 2026-12-25, the same on every run alone; the message says what a run that
-    # differs matched, for comparison)
+    # (1.57 deg max on 2026-12-25, in every run since the mapper runs in one thread; before, a busy
+    # machine sometimes gave 3.26 from the same matches; the message says what a run that differs
+    # matched, for comparison)
     what = {k: summary[k] for k in ("pairs_verified", "points3D", "matches_per_pair", "keypoints_per_image")}
     what["matches.h5 sha1"] = hashlib.sha1((out / "matches.h5").read_bytes()).hexdigest()[:12]
-    assert err["registered"] == 4 and err["rotation_error_deg"]["max"] < 3.0 and err["centre_error_fraction"]["max"] < 0.05, (err, what)
+    assert err["registered"] == 4 and err["rotation_error_deg"]["max"] < 3.0 and err["centre_error_fraction"]["max"] < 0.05, (what, err)
     for f in ("database.db", "pairs.txt", "points.ply", "features.h5", "matches.h5", "summary.json", "reconstruction.png", "run.json"):
         assert (out / f).stat().st_size > 0, f
     assert cv2.imread(str(out / "reconstruction.png")).shape[1] >= 800

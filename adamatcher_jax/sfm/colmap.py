@@ -238,6 +238,15 @@ def screen_verified(
 
 MAPPERS = ("incremental", "global")
 
+# COLMAP's incremental mapper in one thread: with two, the same database and seed gave a different
+# model now and then when the machine was busy (the suite's four-image fountain-P11 case: max
+# rotation error 3.26 instead of 1.57 degrees, 299 instead of 293 points, in 1 of 8 runs beside
+# another job; in one thread 12 of 12 the same), and on a 2-core machine the second thread bought
+# no time (fountain-P11: 5.3-5.6 s in one thread, 4.9-5.5 s in two; docs/history/measurement_log.md,
+# 2026-12-25). The global pipeline keeps one thread per core (one thread: 4.5 instead of 3.7 s
+# there). None: one thread per core (up to 16).
+INCREMENTAL_THREADS: int | None = 1
+
 
 def map_images(
     db_path: Path, image_dir: Path, out_dir: Path, *, refine_intrinsics: bool = True, seed: int = 0, mapper: str = "incremental"
@@ -262,7 +271,7 @@ def map_images(
     else:
         opts = pycolmap.IncrementalPipelineOptions()
         opts.random_seed = seed
-        opts.num_threads = threads
+        opts.num_threads = INCREMENTAL_THREADS or threads
         if not refine_intrinsics:
             opts.ba_refine_focal_length = False
             opts.ba_refine_principal_point = False
