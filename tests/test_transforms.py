@@ -42,25 +42,6 @@ def _assert_tree_close(a, b, atol=1e-5):
             np.testing.assert_allclose(x, y, atol=atol, rtol=1e-5)
 
 
-SLOT_FIELDS = ("keypoints0", "keypoints1", "confidence", "valid", "std", "cell0", "cell1")
-
-
-def _assert_same_matches_any_slot_order(a, b, atol):
-    """Equal outputs up to the order of the match slots: slots of equal confidence are ranked by
-    the top-k, whose order among ties may differ between two differently compiled programs (the
-    fixture README: compare matches as sets). Slots are put in (valid, cell0, cell1) order first."""
-
-    def order(m):
-        return np.lexsort((np.asarray(m.cell1), np.asarray(m.cell0), ~np.asarray(m.valid)))
-
-    ia, ib = order(a), order(b)
-    _assert_tree_close(
-        [np.asarray(getattr(a, f))[ia] for f in SLOT_FIELDS], [np.asarray(getattr(b, f))[ib] for f in SLOT_FIELDS], atol=atol
-    )
-    rest = [f for f in a._fields if f not in SLOT_FIELDS]
-    _assert_tree_close([getattr(a, f) for f in rest], [getattr(b, f) for f in rest], atol=atol)
-
-
 @pytest.mark.slow
 def test_jit_equals_eager(jitted):
     apply, f, var = jitted
