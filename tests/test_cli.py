@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from adamatcher_jax import Matcher, bundled, cli, match_images
+from adamatcher_jax.convert import pop_saved_config
 
 from .conftest import DATA, REFERENCE, REPO, assert_same_matches, load_pair, require
 
@@ -20,17 +21,19 @@ def weights():
 
 
 @pytest.mark.slow
-def test_cli_match_writes_files(tmp_path, weights):
+def test_cli_match_writes_files(tmp_path):
+    """The README's main job in this process: the bundled model (the default weights) on the bundled
+    photos at their size. (The official configuration's CLI path: the next test.)"""
+    if not bundled.DEFAULT_MODEL.exists():
+        pytest.skip("no bundled default model in this checkout")
     out, viz = tmp_path / "m.npz", tmp_path / "m.png"
     rc = cli.main(
         [
             "match",
             str(ASSETS / "st_pauls_0.jpg"),
             str(ASSETS / "st_pauls_1.jpg"),
-            "--weights",
-            weights,
             "--resize",
-            "none",
+            "640",
             "--output",
             str(out),
             "--viz",
@@ -41,12 +44,14 @@ def test_cli_match_writes_files(tmp_path, weights):
     z = np.load(out)
     assert z["keypoints0"].dtype == np.float32 and z["keypoints0"].shape[1] == 2
     n = len(z["confidence"])
-    assert n > 200 and (z["confidence"] > 0.5).all()
+    with np.load(bundled.DEFAULT_MODEL) as m:
+        threshold = pop_saved_config(dict(m)).inference_conf_threshold
+    assert n > 200 and (z["confidence"] > threshold).all()
     for k in ("keypoints0", "keypoints1"):
         # coarse points lie on cell corners inside the image; refinement moves them by <= 4 px
         assert (z[k] >= -4).all() and (z[k][:, 0] <= 640 + 4).all() and (z[k][:, 1] <= 448 + 4).all()
-    # the crop is shifted by (24, 16): most coarse matches are right, so with these random fixture
-    # weights the residual is the (untrained) refinement offset, at most 4 px per axis
+    # the crop is shifted by (24, 16): most matches are right, within the refinement window's
+    # 4 px per axis
     d = np.abs(z["keypoints0"] - z["keypoints1"] - np.array([24, 16], np.float32))
     assert np.mean(d.max(axis=1) <= 4.0 + 1e-3) > 0.6
     assert z["covisibility0"].shape == (80, 80)
