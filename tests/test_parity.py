@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from adamatcher_jax import xla_options
 from adamatcher_jax.api import functional
 from adamatcher_jax.matching import refinement as R
 from adamatcher_jax.nn.fine import FinePair
@@ -28,7 +29,7 @@ def rel_err(a, b):
 @pytest.fixture(scope="module")
 def japply(official_model):
     apply, variables = functional(official_model, return_intermediates=True)
-    f = jax.jit(apply)
+    f = xla_options.jit(apply)
     return lambda *a, **k: f(variables, *a, **k)
 
 
