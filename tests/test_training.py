@@ -28,13 +28,13 @@ def smoke_config(**over):
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    cfg = smoke_config(**{"train.steps": 2, "train.ckpt_every": 1})  # checkpoints 1 and 2
+    cfg = smoke_config(**{"train.steps": 3})  # checkpoints 2 and 3 (every 2 steps and the last)
     a = tmp_path_factory.mktemp("straight")
     b = tmp_path_factory.mktemp("resumed")
     train(cfg, a, progress=False)
-    train(cfg, b, progress=False, stop_after=1)  # interrupted after 1 step ...
-    assert Checkpointer(b / "checkpoints").latest_step() == 1
-    train(cfg, b, progress=False)  # ... and resumed to 2
+    train(cfg, b, progress=False, stop_after=2)  # interrupted after 2 steps ...
+    assert Checkpointer(b / "checkpoints").latest_step() == 2
+    train(cfg, b, progress=False)  # ... and resumed to 3
     # the three calls shared one jitted step, traced once (the restored state has the fresh
     # state's avals and placement: no second trace, no second executable)
     step = list(loop._STEPS.values())[-1]
@@ -53,7 +53,7 @@ def test_resume_is_exact(runs):
     cfg, a, b = runs
     sa, da, _ = _restore(cfg, a)
     sb, db, _ = _restore(cfg, b)
-    assert int(sa.step) == int(sb.step) == 2
+    assert int(sa.step) == int(sb.step) == 3
     for x, y in zip(jax.tree.leaves((sa.params, sa.rest, sa.opt_state)), jax.tree.leaves((sb.params, sb.rest, sb.opt_state))):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert da == db
@@ -73,7 +73,7 @@ def test_resume_is_exact(runs):
     # metrics of the resumed run continue the straight run's numbers
     la = [json.loads(x) for x in (a / "metrics.jsonl").read_text().splitlines()]
     lb = [json.loads(x) for x in (b / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in lb] == [1, 2]
+    assert [r["step"] for r in lb] == [1, 2, 3]
     assert [r["loss"] for r in la] == [r["loss"] for r in lb]
 
 
@@ -94,8 +94,8 @@ def test_tensorboard_scalars_follow_metrics(runs):
 
 @pytest.mark.slow
 def test_gradient_finite_nonzero_and_steps_lower_the_loss(runs):
-    """The issue-3 check: on ONE synthetic pair, the total loss has finite, non-zero gradients and a
-    few AdamW steps lower it."""
+    """On ONE synthetic pair, the total loss has finite, non-zero gradients and a few AdamW steps
+    lower it."""
     cfg, _, _ = runs
     steps_on_one_pair(tiny(), cfg.data.images)
 
@@ -109,7 +109,7 @@ def test_incompatible_or_corrupt_checkpoint_is_refused(runs, tmp_path):
 
     broken = tmp_path / "broken"
     shutil.copytree(b, broken)
-    for f in (broken / "checkpoints" / "2" / "state").rglob("*"):
+    for f in (broken / "checkpoints" / "3" / "state").rglob("*"):
         if f.is_file() and f.stat().st_size > 1000:
             f.write_bytes(b"garbage")
     with pytest.raises(TrainCheckpointError, match="unreadable"):
@@ -133,25 +133,25 @@ def test_weights_from_a_run_checkpoint(runs, tmp_path, capsys):
     def same(x, y):
         return x.keys() == y.keys() and all(np.array_equal(x[k], y[k]) for k in x)
 
-    last = arrays(f"{a}@2")
+    last = arrays(f"{a}@3")
     with np.load(a / "model.npz") as z:
         assert same(last, {k: z[k] for k in z.files if not k.startswith("__")})
-    mid = arrays(f"{a}@1")
-    assert not same(mid, last)  # step 1's own weights, not the newest file
+    mid = arrays(f"{a}@2")
+    assert not same(mid, last)  # step 2's own weights, not the newest file (nor the 2nd checkpoint)
     live = tmp_path / "live"  # a run without model.npz yet: the latest checkpoint
     shutil.copytree(a / "checkpoints", live / "checkpoints")
     assert same(arrays(live), last)
-    assert load_official(f"{a}@1").cfg == load_official(a / "model.npz").cfg  # the run's saved config
+    assert load_official(f"{a}@2").cfg == load_official(a / "model.npz").cfg  # the run's saved config
 
-    with pytest.raises(FileNotFoundError, match=r"no checkpoint 3 \(checkpoints: 1, 2\)"):
-        load_official(f"{a}@3")
+    with pytest.raises(FileNotFoundError, match=r"no checkpoint 1 \(checkpoints: 2, 3\)"):
+        load_official(f"{a}@1")
     with pytest.raises(FileNotFoundError, match="not a train.py run directory"):
         load_official(f"{tmp_path}@1")
     out = tmp_path / "w.npz"
-    assert main(["convert", f"{a}@1", str(out)]) == 0
+    assert main(["convert", f"{a}@2", str(out)]) == 0
     assert same(arrays(out), mid)
     assert main(["convert", f"{a}@7", str(out)]) == 2
-    assert "no checkpoint 7 (checkpoints: 1, 2)" in capsys.readouterr().err
+    assert "no checkpoint 7 (checkpoints: 2, 3)" in capsys.readouterr().err
 
 
 @pytest.mark.slow

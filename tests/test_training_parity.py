@@ -234,10 +234,11 @@ def test_parameter_gradients_equal_official(run):
     RMS over the branch / total): on an AMD EPYC Zen 3 (AVX2) PZ 7.1e-3 (decoder) / - / 6.3e-3,
     PZs - / - / 5e-5, TP - / - / 6.0e-3; on an AMD EPYC Zen 5 (AVX-512, 2026-12-24) PZ 8.8e-4 /
     6.9e-4 / 7.0e-4, PZs 1.03e-2 (`layers2.0.q_proj`) / 3.3e-3 / 1.6e-3, TP 6.0e-3 / 4.4e-3 /
-    5.0e-3. The official norms carry that much float32 rounding: the same step in float64 is 2.5e-3 /
-    4.6e-3 / 1.27e-2 from them at its worst parameter, 2.4e-3 / 3.1e-4 / 1.04e-2 in the total
-    (benchmarks/investigations/training_parity/float64.py, docs/TRAINING.md), so no float32 port
-    can be held to 1e-3. Tolerances: 2e-2 relative per parameter of the branch and 1e-2 for their RMS, 3e-3 for
+    5.0e-3. Our norm of PZ's `decoder.layers.0.self_attn.v_proj.bias` thus moves by >= 6.3e-3 between
+    the two CPUs, and the same step in float64 (every discrete decision the official one) is 2.5e-3 /
+    4.6e-3 / 1.27e-2 from the official norms at its worst parameter, 2.4e-3 / 3.1e-4 / 1.04e-2 in the
+    total (benchmarks/investigations/training_parity/float64.py, docs/TRAINING.md): 1e-3 is below
+    what the official float32 numbers determine. Tolerances: 2e-2 relative per parameter of the branch and 1e-2 for their RMS, 3e-3 for
     the parameters downstream of it (`DOWNSTREAM`, measured <= 2e-3 on the Zen 3, 2.3e-4 on the Zen 5), the total within
     1e-2. A norm below 1e-6 of the total (the decoder's first self-attention, whose single query
     token makes it a constant; the heatmap bias a softmax ignores) is rounding noise in both codes:

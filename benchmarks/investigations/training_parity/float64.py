@@ -1,19 +1,21 @@
 """How far the official float32 gradient norms are from the same step in float64.
 
 The training-parity fixtures (`../shared/reference/supervision`) hold the official model's
-gradient norms, computed in float32 on a saturated network. This script runs our teacher-forced
-training step of `tests/test_training_parity.py` (same inputs, weights, recorded draws, BatchNorm
-grouping) in float64 (`--dtype float64`: `jax_enable_x64`, the weights, images and every cast the
-library makes to float32 widened to float64) or in float32 (`--dtype float32`, the test's program
-at the default fusions), and compares each of the 199 parameter gradient norms with the official
-ones. If the float64 step is as far from the official norms as our float32 step, the official
-norms carry that much float32 rounding and no port can be certified tighter against them.
+gradient norms, computed in float32 on a saturated network. This script runs the training-parity
+test's own teacher-forced step (`tests/test_training_parity.compute`: the same inputs, weights,
+recorded draws, BatchNorm grouping, loss-input gradients and compile options) in float64
+(`--dtype float64`: `jax_enable_x64`; the weights, the batch and every `jnp.float32` cast of the
+library widened to float64 -- only the bilinear resampling weights of the backbone's upsampling,
+numpy float32 constants, stay float32) or in float32 (`--dtype float32`, the test's program as it
+is). It then runs every check of the test module on the result (which pass, which fail and how) and
+compares each parameter's gradient norm with the official one (those at or above 1e-6 of the total
+norm, as the test does).
 
     python benchmarks/investigations/training_parity/float64.py --dtype float64 [--cases plane_zoom ...]
 
-Writes `float64.json` (or `float32.json`) beside this file, unless `--out`. An investigation,
-not a library feature: widening `jnp.float32` to float64 is done by replacing the attribute for
-this process only.
+Writes `float64.json` / `float32.json` beside this file (with `--cases`, `<dtype>_<cases>.json`),
+unless `--out`. An investigation, not a library feature: `jnp.float32` is replaced by float64 in
+the jax.numpy module for this process only.
 """
 
 import argparse
@@ -27,17 +29,32 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[2]
 CASES = ["plane_zoom", "plane_zoom_swapped", "two_planes_megadepth"]
+CHECKS = [
+    "test_discrete_decisions_equal_official",
+    "test_fine_outputs_equal_official",
+    "test_loss_terms_equal_official",
+    "test_batchnorm_statistics_after_the_step",
+    "test_parameter_gradients_equal_official",
+    "test_gradients_at_the_loss_inputs_equal_official",
+]
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--dtype", choices=("float64", "float32"), default="float64")
-    ap.add_argument("--cases", nargs="+", default=CASES, choices=CASES)
+    ap.add_argument("--cases", nargs="+", default=None, choices=CASES)
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
-    os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")  # the test suite's level
-    cache = tempfile.TemporaryDirectory(prefix="float64-investigation-")  # the tests' compilation cache (conftest.py)
+    cases = a.cases or CASES
+    # the test suite's compiles (tests/conftest.py), set before jax is imported
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = (flags + " --xla_backend_optimization_level=0").strip()
+    os.environ["ADAMATCHER_JAX_FAST_COMPILE"] = "1"
+    # tests/conftest.py makes a compilation-cache folder unless given one: a temporary one, removed at the end
+    cache = tempfile.TemporaryDirectory(prefix="float64-investigation-")
     os.environ.setdefault("ADAMATCHER_TEST_JAX_CACHE", cache.name)
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["ADAMATCHER_TEST_JAX_CACHE"])
     import jax
 
     wide = a.dtype == "float64"
@@ -50,66 +67,66 @@ def main(argv=None):
     from flax import nnx
 
     sys.path.insert(0, str(REPO))
-    from adamatcher_jax import xla_options
     from adamatcher_jax.convert import load_official, torch_key
-    from adamatcher_jax.matching import assignment
-    from adamatcher_jax.training.forward import training_loss
-    from tests import test_training_parity as T  # the fixtures' batch and recorded draws
+    from tests import test_training_parity as T
 
+    weights = T.REFERENCE / "weights.npz"
+    missing = [p for p in [weights] + [T.SUP / f"{k}_{c}.npz" for c in cases for k in ("supervision", "loss")] if not p.exists()]
+    if missing:
+        sys.exit(f"missing fixture(s): {', '.join(map(str, missing))} (the shared reference folder)")
     dt = np.float64 if wide else np.float32
+
+    def cast(tree):
+        return jax.tree.map(lambda x: np.asarray(x, dt) if np.asarray(x).dtype.kind == "f" else x, tree)
+
+    batch_of = T._batch
+    T._batch = lambda z: cast(batch_of(z))  # the test's batch, widened
     rows = []
-    for case in a.cases:
+    for case in cases:
         t0 = time.perf_counter()
-        model = load_official(T.REFERENCE / "weights.npz")
-        z, lz = T._load(f"supervision_{case}"), T._load(f"loss_{case}")
-        batch = T._batch(z)
-        cfg = model.cfg
-        (H0, W0), (H1, W1) = batch["image0"].shape[1:3], batch["image1"].shape[1:3]
-        n_rows = assignment.num_train_rows(H0 * W0 // 64, H1 * W1 // 64)
-        forced = T._forced(lz, n_rows, cfg.num_decoder_layers, cfg.d_model)
-        model.train()
-        gd, params, rest = nnx.split(model, nnx.Param, ...)
-        cast = lambda t: jax.tree.map(lambda x: np.asarray(x, dt) if np.asarray(x).dtype.kind == "f" else x, t)  # noqa: E731
-        params, rest, batch = cast(params), cast(rest), cast(batch)
-
-        def step(params, rest, batch, forced, gd=gd):
-            m = nnx.merge(gd, params, rest)
-
-            def loss_fn(m):
-                return training_loss(m, batch, jax.random.key(0), padding="official", forced=forced)
-
-            with jax.default_matmul_precision("highest"):
-                (loss, _), grads = nnx.value_and_grad(loss_fn, has_aux=True)(m)
-            return loss, grads
-
-        text = str(jax.make_jaxpr(step)(params, rest, batch, forced))
-        # the test's program: XLA's default fusions, the suite's fast compiles
-        jitted = jax.jit(step, compiler_options=xla_options.fast_compile_options())
-        loss, grads = jax.device_get(jitted(params, rest, batch, forced))
-        ours = {torch_key(p): float(np.linalg.norm(np.asarray(v.get_value(), np.float64))) for p, v in nnx.to_flat_state(grads)}
+        model = load_official(weights)
+        nnx.update(model, cast(nnx.state(model)))
+        text = str(jax.make_jaxpr(lambda s: s)(nnx.state(model, nnx.Param)))  # the parameters' dtypes
+        r = T.compute(case, model)
+        checks = {}
+        for name in CHECKS:
+            try:
+                getattr(T, name)(r)
+                checks[name] = "pass"
+            except AssertionError as e:
+                checks[name] = "FAIL: " + " ".join(str(e).split())[:400]
+        lz = r["lz"]
+        ours = {torch_key(p): float(np.linalg.norm(np.asarray(v.get_value(), np.float64))) for p, v in nnx.to_flat_state(r["grads"])}
         total = float(lz["grad.total_norm"])
-        rel = {n: (ours[n] - r) / r for n, r in zip(lz["grad.param_names"], lz["grad.param_norms"]) if r >= 1e-6 * total}
+        rel = {str(n): (ours[n] - ref) / ref for n, ref in zip(lz["grad.param_names"], lz["grad.param_norms"]) if ref >= 1e-6 * total}
         branch = [v for n, v in rel.items() if not n.startswith(T.DOWNSTREAM)]
         down = {n: v for n, v in rel.items() if n.startswith(T.DOWNSTREAM)}
         worst = sorted(rel.items(), key=lambda kv: -abs(kv[1]))
+        terms = r["aux"]["terms"]
         row = {
             "case": case,
             "dtype": a.dtype,
-            # values of the program's jaxpr typed float32 (numpy constants of the resampling weights)
-            "f32_values_in_program": text.count("f32["),
-            "f64_values_in_program": text.count("f64["),
-            "loss_rel": float(loss) / float(lz["loss.total"]) - 1,
+            "parameter_dtypes": sorted({d for d in ("f32", "f64") if f"{d}[" in text}),
+            "checks": checks,
+            "loss_rel": float(r["loss"]) / float(lz["loss.total"]) - 1,
+            "loss_terms_rel": {
+                k: float(terms[k][0]) / float(lz[f"loss.{k}"]) - 1
+                for k in ("cas0", "cas1", "refine_dir0", "refine_dir1")
+                if float(lz[f"loss.{k}"]) != 0
+            }
+            | {"matching": float(terms["matching"][0]) / float(lz["loss.matching_per_element"][0]) - 1},
             "total_norm_rel": float(np.sqrt(sum(v * v for v in ours.values()))) / total - 1,
-            "worst": [[str(n), v] for n, v in worst[:3]],
+            "worst": [[n, v] for n, v in worst[:3]],
             "worst_downstream": max(down.items(), key=lambda kv: abs(kv[1])),
             "rms_branch": float(np.sqrt(np.mean(np.square(branch)))),
             "parameters_over_1e-3": int(sum(abs(v) > 1e-3 for v in rel.values())),
             "parameters_compared": len(rel),
+            "relative_error": rel,  # every compared parameter: (ours - official) / official
             "seconds": round(time.perf_counter() - t0, 1),
         }
-        print(json.dumps(row), flush=True)
+        print(json.dumps({k: v for k, v in row.items() if k != "relative_error"}), flush=True)
         rows.append(row)
-    out = a.out or HERE / f"{a.dtype}.json"
+    out = a.out or HERE / (f"{a.dtype}.json" if a.cases is None else f"{a.dtype}_{'_'.join(cases)}.json")
     out.write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "jax": jax.__version__, "rows": rows}, indent=1) + "\n")
     print(f"wrote {out}")
     cache.cleanup()
