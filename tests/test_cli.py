@@ -46,14 +46,15 @@ def test_cli_match_writes_files(tmp_path):
     n = len(z["confidence"])
     with np.load(bundled.DEFAULT_MODEL) as m:
         threshold = pop_saved_config(dict(m)).inference_conf_threshold
-    assert n > 200 and (z["confidence"] > threshold).all()
+    # the bundled model's saved proposal threshold (0.2) applies, not the config's default 0.5
+    assert n > 200 and (z["confidence"] > threshold).all() and (z["confidence"] <= 0.5).any()
     for k in ("keypoints0", "keypoints1"):
         # coarse points lie on cell corners inside the image; refinement moves them by <= 4 px
         assert (z[k] >= -4).all() and (z[k][:, 0] <= 640 + 4).all() and (z[k][:, 1] <= 448 + 4).all()
-    # the crop is shifted by (24, 16): most matches are right, within the refinement window's
-    # 4 px per axis
+    # the crop is shifted by (24, 16): most matches are right to a pixel (measured 2026-12-25: 90 %
+    # within 1 px, 92 % within 2 px; the rest are wrong coarse cells)
     d = np.abs(z["keypoints0"] - z["keypoints1"] - np.array([24, 16], np.float32))
-    assert np.mean(d.max(axis=1) <= 4.0 + 1e-3) > 0.6
+    assert np.mean(d.max(axis=1) <= 1.0 + 1e-3) > 0.8
     assert z["covisibility0"].shape == (80, 80)
 
 
