@@ -149,7 +149,9 @@ def _differences(run: Path, stamp: dict, most: int = 4) -> str:
     for k, v in stamp["settings"].items():
         if k in was and was[k] != v:
             diff.append(f"{k}: {was[k]!r} there, {v!r} here")
-    return "; ".join(diff[:most]) + ("; ..." if len(diff) > most else "") if diff else "its run.json differs"
+    if not diff:
+        return "its run.json differs"
+    return "; ".join(diff[:most]) + ("; ..." if len(diff) > most else "")
 
 
 def _prepare_out(out: Path, stamp: dict, overwrite: bool, log) -> bool:

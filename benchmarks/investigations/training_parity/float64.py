@@ -86,7 +86,6 @@ def main(argv=None):
         t0 = time.perf_counter()
         model = load_official(weights)
         nnx.update(model, cast(nnx.state(model)))
-        text = str(jax.make_jaxpr(lambda s: s)(nnx.state(model, nnx.Param)))  # the parameters' dtypes
         r = T.compute(case, model)
         checks = {}
         for name in CHECKS:
@@ -106,7 +105,7 @@ def main(argv=None):
         row = {
             "case": case,
             "dtype": a.dtype,
-            "parameter_dtypes": sorted({d for d in ("f32", "f64") if f"{d}[" in text}),
+            "parameter_dtypes": sorted({f"f{np.dtype(x.dtype).itemsize * 8}" for x in jax.tree.leaves(nnx.state(model, nnx.Param))}),
             "checks": checks,
             "loss_rel": float(r["loss"]) / float(lz["loss.total"]) - 1,
             "loss_terms_rel": {
