@@ -47,6 +47,17 @@ def _batch(z):
     return b
 
 
+def _default_fusions_but_convolutions() -> dict:
+    """XLA's default YNNPACK fusions less the convolutions (where this XLA takes the option; else
+    its defaults): the dot and reduction fusions the tolerances below were measured with, and the
+    convolutions on XLA's own kernels, as at the library's options. YNNPACK's weight gradient of the
+    fine heatmap's 3x3 convolution (384 windows of 25x25) takes 8 s of PZ's 25 s step and 30 s of
+    TP's 52 s, and its convolutions' rounding moved PZ's gradient norms 7e-3 from the official ones
+    on an AVX2 EPYC, against 8e-4 with XLA's kernels (2026-12-25)."""
+    types = "LIBRARY_FUSION_TYPE_DOT,LIBRARY_FUSION_TYPE_REDUCE"
+    return {xla_options.OPTION: types} if xla_options.supported({xla_options.OPTION: types}) else {}
+
+
 def _forced(lz, n_rows: int, n_layers: int, d: int) -> ForcedDraws:
     """The official draws in the seam's layout: dropout call n is image n // (2 * n_layers), decoder
     layer (n // 2) % n_layers, site n % 2 (self then cross attention); prediction rows read the query cell of
@@ -85,12 +96,12 @@ def compute(case, model):
     gd, params, rest = nnx.split(model, nnx.Param, ...)
     model.eval()
 
-    # XLA's default fusions (the tolerances below were measured with them; with the library's YNNPACK
-    # setting, `xla_options.compiler_options`, 3 of PZ's 1280 co-visibility probabilities are
-    # just over 1e-3 off), and the suite's fast compiles (conftest.py). Measured on 2 cores: pinned
-    # to one core the same program rounds differently and PZ misses these tolerances the same way
-    # (docs/TRAINING.md, "Training fidelity")
-    @functools.partial(jax.jit, compiler_options=xla_options.fast_compile_options())
+    # XLA's default fusions less YNNPACK's convolutions (the tolerances below were measured with
+    # them; with no YNNPACK fusions at all, the library's `xla_options.compiler_options`, a few
+    # co-visibility probabilities are over 1e-3 off), and the suite's fast compiles (conftest.py).
+    # Measured on 2 cores: pinned to one core the default program rounded differently and PZ missed
+    # these tolerances the same way (docs/TRAINING.md, "Training fidelity")
+    @functools.partial(jax.jit, compiler_options=xla_options.fast_compile_options() | _default_fusions_but_convolutions())
     def step(params, rest, batch, forced):
         m = nnx.merge(gd, params, rest)
 
@@ -231,15 +242,17 @@ def test_parameter_gradients_equal_official(run):
     gradient norms by up to 1.7e-3 and the total by 1.6e-3, by 1e-6 (a 4000th of a grey level) up
     to 3.9e-2 and 1.9 %; every operation of ours rounds differently from torch's, and the CPU's
     kernels round differently again. Measured, ours against the official ones (worst parameter /
-    RMS over the branch / total): on an AMD EPYC Zen 3 (AVX2) PZ 7.1e-3 (decoder) / - / 6.3e-3,
-    PZs - / - / 5e-5, TP - / - / 6.0e-3; on an AMD EPYC Zen 5 (AVX-512, 2026-12-24) PZ 8.8e-4 /
-    6.9e-4 / 7.0e-4, PZs 1.03e-2 (`layers2.0.q_proj`) / 3.3e-3 / 1.6e-3, TP 6.0e-3 / 4.4e-3 /
-    5.0e-3. Our norm of PZ's `decoder.layers.0.self_attn.v_proj.bias` thus moves by >= 6.3e-3 between
-    the two CPUs, and the same step in float64 (every discrete decision the official one) is 2.5e-3 /
+    RMS over the branch / total), with YNNPACK's convolutions: on an AMD EPYC Zen 3 (AVX2) PZ
+    7.1e-3 (decoder) / - / 6.3e-3, PZs - / - / 5e-5, TP - / - / 6.0e-3; on an AMD EPYC Zen 5
+    (AVX-512, 2026-12-24) PZ 8.8e-4 / 6.9e-4 / 7.0e-4, PZs 1.03e-2 (`layers2.0.q_proj`) / 3.3e-3 /
+    1.6e-3, TP 6.0e-3 / 4.4e-3 / 5.0e-3; with XLA's convolutions (this program), on an AVX2 EPYC
+    (2026-12-25) PZ 8.2e-4 / 6.9e-4 / 7.4e-4, PZs 6.2e-3 / 2.7e-3 / 1.2e-3, TP 6.6e-3 / 4.9e-3 /
+    5.5e-3. Our norm of PZ's `decoder.layers.0.self_attn.v_proj.bias` thus moved by >= 6.3e-3 between
+    two CPUs with one convolution kernel, and the same step in float64 (every discrete decision the official one) is 2.5e-3 /
     4.6e-3 / 1.27e-2 from the official norms at its worst parameter, 2.4e-3 / 3.1e-4 / 1.04e-2 in the
     total (benchmarks/investigations/training_parity/float64.py, docs/TRAINING.md): 1e-3 is below
     what the official float32 numbers determine. Tolerances: 2e-2 relative per parameter of the branch and 1e-2 for their RMS, 3e-3 for
-    the parameters downstream of it (`DOWNSTREAM`, measured <= 2e-3 on the Zen 3, 2.3e-4 on the Zen 5), the total within
+    the parameters downstream of it (`DOWNSTREAM`, measured <= 2e-3 on the Zen 3, 2.3e-4 on the Zen 5, 2.3e-4 with XLA's convolutions), the total within
     1e-2. A norm below 1e-6 of the total (the decoder's first self-attention, whose single query
     token makes it a constant; the heatmap bias a softmax ignores) is rounding noise in both codes:
     within 1e-6 of the total, absolute. A gradient path the official graph does not have, or one it
