@@ -14,7 +14,10 @@ order of a few float32 reductions changes (the parity tests hold).
   user's choice wins), or with the opt-out `ADAMATCHER_JAX_YNN_FUSIONS=1`.
 * Fast compiles, `ADAMATCHER_JAX_FAST_COMPILE=1` (CPU, off by default): also LLVM's optimisation
   level 0 and no XLA:CPU fusion emitters (which build an MLIR pipeline per fused kernel), for
-  programs compiled once and run a few times -- notebooks, tests, short experiments. On one core
+  programs compiled once and run a few times -- notebooks, tests, short experiments -- and the
+  generated code as one LLVM module (`xla_cpu_parallel_codegen_split_count` 1: on a 2-core
+  AMD EPYC the split into modules compiled in parallel cost more than it saved, the tiny step's
+  XLA compile 9.1-12.3 -> 6.9-7.7 s, back to back, 2026-12-25). On one core
   of a 2-core AMD EPYC (2026-12-24, `benchmarks/investigations/xla_options/fast_compile.py`): the
   tiny preset's training step at 256 px compiles in 17.7 s instead of 80.8 s and runs in 2.93 s
   instead of 0.90 s; the bundled model's forward pass at 480x640 compiles in 5.7 s instead of
@@ -41,7 +44,11 @@ OPTION = "xla_cpu_experimental_ynn_fusion_type"
 OPT_OUT = "ADAMATCHER_JAX_YNN_FUSIONS"
 CPU_OPTIONS = {OPTION: ""}  # the empty list: no YNNPACK library fusions
 FAST_COMPILE = "ADAMATCHER_JAX_FAST_COMPILE"
-FAST_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+FAST_COMPILE_OPTIONS = {
+    "xla_backend_optimization_level": 0,
+    "xla_cpu_use_fusion_emitters": False,
+    "xla_cpu_parallel_codegen_split_count": 1,
+}
 
 
 def _on(name: str) -> bool:

@@ -1,8 +1,12 @@
 """Data parallelism: the sharded steps (shard_map, pmap) equal the single-device step, with one
 collective per dtype for the averages. (The training runs: tests/test_parallel_runs.py.)
 
-The step checks share one fresh process with 2 virtual CPU devices (global batch of 2 pairs, tiny
-preset): the single-device step, then the shard_map and the pmap steps on the same state and batch.
+Each sharded step runs in a fresh process with 2 virtual CPU devices (global batch of 2 pairs,
+tiny preset) beside the single-device step on the same state and batch. The single-device step
+runs its two pairs vmapped (`make_train_step(pairs="vmap")`: it compiles in about the time of one
+pair, 2.5x faster than the two unrolled copies) and the sharded steps their one pair per device
+unrolled, as training runs them: the two pair loops are checked against each other here, the
+loss of both at two pairs in tests/test_training.py.
 """
 
 import json
@@ -75,7 +79,7 @@ def compare(name, new, m, lead=False):
 """
 
 REFERENCE = """
-single, m1 = compiled_step(gd, tx, None, **kw)(jax.device_put(host), batch, key)  # one device
+single, m1 = compiled_step(gd, tx, None, pairs="vmap", **kw)(jax.device_put(host), batch, key)  # one device
 single, m1 = jax.device_get(single), jax.device_get(m1)
 """
 
@@ -90,49 +94,61 @@ compare("pmap", new, m, lead=True)
 """
 
 
-@pytest.fixture(scope="module")
-def results(tmp_path_factory):
-    """The single-device step on the global batch, then the shard_map and pmap steps compared with
-    it, in one process (one start, one model initialisation): {"shard_map": ..., "pmap": ...}."""
-    folder = tmp_path_factory.mktemp("parallel")
-    script = folder / "parallel.py"
+def _run(tmp_path_factory, mode: str, body: str) -> dict:
+    """The single-device step on the global batch, then the `mode` step compared with it, in a
+    fresh 2-device process; the comparison's figures."""
+    folder = tmp_path_factory.mktemp(mode)
+    script = folder / f"{mode}.py"
     images, config = str(require(DATA / "natural")), str(REPO / "configs" / "tiny_smoke.json")
     overrides = [f'data.images=["{images}"]', "train.batch_size=2"]  # as tests/test_parallel_runs.py
     common = COMMON.format(repo=str(REPO), images=images, config=config, overrides=overrides)
-    script.write_text(common + "".join(textwrap.dedent(body) for body in (REFERENCE, SHARD_MAP, PMAP)))
+    script.write_text(common + textwrap.dedent(REFERENCE) + textwrap.dedent(body))
     env = dict(os.environ, XLA_FLAGS=TWO_DEVICES)
     p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env)
     assert p.returncode == 0, p.stderr[-3000:]
-    out = [json.loads(line) for line in p.stdout.splitlines() if line.startswith("{")]
-    return {r.pop("name"): r for r in out}
+    (out,) = [json.loads(line) for line in p.stdout.splitlines() if line.startswith("{")]
+    assert out.pop("name") == mode
+    return out
+
+
+# (the second process reads the single-device step from the compilation cache of the test run)
+@pytest.fixture(scope="module")
+def shard_map_result(tmp_path_factory):
+    return _run(tmp_path_factory, "shard_map", SHARD_MAP)
+
+
+@pytest.fixture(scope="module")
+def pmap_result(tmp_path_factory):
+    return _run(tmp_path_factory, "pmap", PMAP)
 
 
 def _check(r):
     """Loss within 1e-5 relative, the gradient norm within 1e-4; gradients (Adam's first moment)
     within 3e-3 of the largest (float32 reduction order); BatchNorm statistics (global-batch) within
-    1e-5. Measured on configs/tiny_smoke.json at 256 px (2026-12-23): loss 2e-7, gradient norm
-    5.6e-5, gradients 7e-4 (shard_map) and 2.6e-4 (pmap), statistics 1e-6. The differences come from
+    1e-5. Measured on configs/tiny_smoke.json at 256 px against the vmapped single-device step
+    (2026-12-25): loss 2e-7, gradient norm 6.5e-6, gradients 7.1e-4 (shard_map) and 7.2e-5 (pmap),
+    statistics 8e-7. The differences come from
     the backbone's convolution kernels, whose gradients pass BatchNorm's batch statistics: with XLA's
     YNNPACK reductions (its default) one device and two agree to 6e-5, with the library's compile
     options (YNNPACK fusions off, `adamatcher_jax.xla_options`) to 1.9e-3 (224 px, SGD step,
     docs/history/measurement_log.md, 2026-12-18). A shard_map step that does not average the
-    gradients over the devices fails: gradients off by 0.52 of the largest, gradient norm 28 vs 22."""
+    gradients over the devices fails: gradient norm 27.9 vs 21.8 (checked 2026-12-25)."""
     for (a, b), tol in zip((r["loss"], r["grad_norm"]), (1e-5, 1e-4)):
         assert abs(a - b) <= tol * abs(a), r
     assert r["grad_rel_diff"] <= 3e-3 and r["stats_abs_diff"] <= 1e-5, r
 
 
 @pytest.mark.slow
-def test_shard_map_step_equals_single_device(results):
+def test_shard_map_step_equals_single_device(shard_map_result):
     """The `axis_name` step (gradients, metrics and BatchNorm statistics averaged over the axis;
     per-pair random draws by global pair index) under shard_map ..."""
-    _check(results["shard_map"])
+    _check(shard_map_result)
 
 
 @pytest.mark.slow
-def test_pmap_step_equals_single_device(results):
+def test_pmap_step_equals_single_device(pmap_result):
     """... and under jax.pmap."""
-    _check(results["pmap"])
+    _check(pmap_result)
 
 
 def test_packed_pmean_is_the_per_leaf_mean_in_one_collective_per_dtype():

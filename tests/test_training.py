@@ -101,6 +101,39 @@ def test_gradient_finite_nonzero_and_steps_lower_the_loss(runs):
 
 
 @pytest.mark.slow
+def test_pair_loops_give_the_same_loss_per_pair():
+    """`training_loss` over two different pairs, unrolled (what training runs) and vmapped (the
+    single-device reference of tests/test_parallel.py): the same loss terms for each pair. A loop
+    that fed one pair's inputs to both copies would give two equal rows."""
+    from adamatcher_jax import xla_options
+    from adamatcher_jax.training.forward import training_loss
+
+    src = SyntheticPairs(list_images(require(DATA / "natural")), SyntheticConfig(size=256), seed=0)  # the smallest size
+    batch = jax.tree.map(jax.numpy.asarray, next(batches(src, 2, num_threads=1)))
+    gd, params, rest = nnx.split(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), nnx.Param, ...)
+
+    def terms(pairs):
+        def f(params, rest, batch, key):
+            model = nnx.merge(gd, params, rest)
+            model.train()
+            with jax.default_matmul_precision("highest"):
+                loss, aux = training_loss(model, batch, key, pairs=pairs)
+            return loss, aux["terms"]
+
+        loss, t = xla_options.jit(f)(params, rest, batch, jax.random.key(3))
+        return float(loss), {k: np.asarray(v) for k, v in t.items()}
+
+    (lu, tu), (lv, tv) = terms("unroll"), terms("vmap")
+    assert tu.keys() == tv.keys() and all(v.shape == (2,) for v in tu.values())
+    assert abs(lu - lv) <= 1e-5 * abs(lu), (lu, lv)
+    for k in tu:
+        np.testing.assert_allclose(tv[k], tu[k], rtol=1e-5, atol=1e-6, err_msg=k)
+    assert abs(tu["matching"][0] - tu["matching"][1]) > 1e-3 * abs(tu["matching"][0]), tu["matching"]
+    with pytest.raises(ValueError, match="pairs must be one of unroll, vmap"):
+        training_loss(nnx.merge(gd, params, rest), batch, jax.random.key(3), pairs="scan")
+
+
+@pytest.mark.slow
 def test_incompatible_or_corrupt_checkpoint_is_refused(runs, tmp_path):
     cfg, _, b = runs
     with pytest.raises(TrainCheckpointError, match="different 'optim'"):

@@ -157,6 +157,7 @@ def ground_truth_for(batch: dict, i_hw0, i_hw1, padding: str = "exclude"):
 
 
 REQUIRED = ("image0", "image1")
+PAIR_LOOPS = ("unroll", "vmap")  # `training_loss(pairs=...)`
 
 
 def check_batch(batch: dict):
@@ -186,6 +187,7 @@ def training_loss(
     pair_offset=0,
     forced: ForcedDraws | None = None,
     details: bool = False,
+    pairs: str = "unroll",
 ):
     """Mean official loss over the pairs of `batch` in training mode, and per-pair diagnostics.
 
@@ -201,9 +203,17 @@ def training_loss(
     what the whole batch draws on one device.
     forced: recorded draws replacing the key's (`ForcedDraws`, teacher forcing); details: also
     return each pair's intermediate results, aux['details'] (a list of `PairDetails`).
+    pairs: how the per-pair stages run over the B pairs -- "unroll" (one copy of the program per
+    pair; the fastest steps on a CPU, where the copies run on different cores) or "vmap" (one
+    batched copy: compiles in about the time of one pair whatever B is, but runs slower on a CPU;
+    the same loss and gradients to float32 rounding). Measured on the tiny smoke step at 256 px,
+    2-core AMD EPYC, LLVM level 0: batch 2 compile 46.0 -> 20.9 s, step 2.0 -> 2.3-2.6 s; batch 4
+    compile 112.7 -> 25.3 s, step 4.9 -> 7.5 s (docs/history/measurement_log.md).
     Matmul precision: call under `jax.default_matmul_precision(model.cfg.precision)` (the training
     step does); setting it here would put NNX's BatchNorm update in another trace context.
     """
+    if pairs not in PAIR_LOOPS:
+        raise ValueError(f"pairs must be one of {', '.join(PAIR_LOOPS)}, got {pairs!r}")
     check_batch(batch)
     im0 = batch["image0"].astype(jnp.float32)
     im1 = batch["image1"].astype(jnp.float32)
@@ -241,8 +251,13 @@ def training_loss(
     body = jax.checkpoint(one) if remat else one
     pick = lambda t, i: jax.tree.map(lambda x: x[i], t)  # noqa: E731
     xs = (f8_0, f2_0, f8_1, f2_1, mask0, mask1, sc0, sc1, gts, keys)
-    outs = [body(pick(xs, i), None if forced is None else pick(forced, i)) for i in range(B)]
-    totals, terms, diag = jax.tree.map(lambda *x: jnp.stack(x), *[o[:3] for o in outs])
+    if pairs == "vmap":
+        if details:
+            raise ValueError("training_loss(details=True) returns each pair's details: it needs pairs='unroll'")
+        totals, terms, diag = jax.vmap(lambda a, f: body(a, f)[:3])(xs, forced)
+    else:
+        outs = [body(pick(xs, i), None if forced is None else pick(forced, i)) for i in range(B)]
+        totals, terms, diag = jax.tree.map(lambda *x: jnp.stack(x), *[o[:3] for o in outs])
     aux = {"terms": terms, "ground_truth": (gts.num0, gts.num1), **diag}
     if details:
         aux["details"] = [o[3] for o in outs]

@@ -255,6 +255,7 @@ def make_train_step(
     remat: bool = False,
     trainable: tuple[str, ...] = (),
     flat_update: bool = True,
+    pairs: str = "unroll",
 ):
     """Returns step(state, batch, key) -> (state, metrics). Pure; jit it (or shard_map / pmap it
     with `axis_name`). `key` is folded with the step so a resumed run draws the same numbers.
@@ -270,7 +271,11 @@ def make_train_step(
     only sums in another order, ~1 float32 rounding); the program has one fused update instead
     of ~15 operations per leaf, which took a quarter of the tiny preset's compile time. A
     transformation that needs the parameter tree (`optax.masked`, `optax.multi_transform`):
-    `flat_update=False`; parameters of mixed dtypes take the per-leaf form by themselves."""
+    `flat_update=False`; parameters of mixed dtypes take the per-leaf form by themselves.
+
+    `pairs`: "unroll" (default) or "vmap", how the per-pair stages run over a device's pairs
+    (`training_loss`): vmap compiles a batch of B pairs in about the time of one, unrolling runs
+    faster on a CPU."""
     trainable = tuple(trainable)
 
     def step(state: TrainState, batch, key):
@@ -285,7 +290,7 @@ def make_train_step(
         offset = 0 if axis_name is None else jax.lax.axis_index(axis_name) * batch["image0"].shape[0]
 
         def loss_fn(m):
-            return training_loss(m, batch, k, padding=padding, remat=remat, pair_offset=offset)
+            return training_loss(m, batch, k, padding=padding, remat=remat, pair_offset=offset, pairs=pairs)
 
         wrt = trainable_filter(trainable) if trainable else nnx.Param
         with jax.default_matmul_precision(precision):
