@@ -247,12 +247,14 @@ def test_parameter_gradients_equal_official(run):
     (AVX-512, 2026-12-24) PZ 8.8e-4 / 6.9e-4 / 7.0e-4, PZs 1.03e-2 (`layers2.0.q_proj`) / 3.3e-3 /
     1.6e-3, TP 6.0e-3 / 4.4e-3 / 5.0e-3; with XLA's convolutions (this program), on an AVX2 EPYC
     (2026-12-25) PZ 8.2e-4 / 6.9e-4 / 7.4e-4, PZs 6.2e-3 / 2.7e-3 / 1.2e-3, TP 6.6e-3 / 4.9e-3 /
-    5.5e-3. Our norm of PZ's `decoder.layers.0.self_attn.v_proj.bias` thus moved by >= 6.3e-3 between
-    two CPUs with one convolution kernel, and the same step in float64 (every discrete decision the official one) is 2.5e-3 /
-    4.6e-3 / 1.27e-2 from the official norms at its worst parameter, 2.4e-3 / 3.1e-4 / 1.04e-2 in the
-    total (benchmarks/investigations/training_parity/float64.py, docs/TRAINING.md): 1e-3 is below
-    what the official float32 numbers determine. Tolerances: 2e-2 relative per parameter of the branch and 1e-2 for their RMS, 3e-3 for
-    the parameters downstream of it (`DOWNSTREAM`, measured <= 2e-3 on the Zen 3, 2.3e-4 on the Zen 5, 2.3e-4 with XLA's convolutions), the total within
+    5.5e-3. Our norm of PZ's `decoder.layers.0.self_attn.v_proj.bias` thus moved by >= 6.3e-3
+    between two CPUs with one convolution kernel, and the same step in float64 (every discrete
+    decision the official one) is 2.5e-3 / 4.6e-3 / 1.27e-2 from the official norms at its worst
+    parameter, 2.4e-3 / 3.1e-4 / 1.04e-2 in the total
+    (benchmarks/investigations/training_parity/float64.py, docs/TRAINING.md): 1e-3 is below what
+    the official float32 numbers determine. Tolerances: 2e-2 relative per parameter of the branch
+    and 1e-2 for their RMS, 3e-3 for the parameters downstream of it (`DOWNSTREAM`, measured
+    <= 2e-3 on the Zen 3, 2.3e-4 on the Zen 5, 2.3e-4 with XLA's convolutions), the total within
     1e-2. A norm below 1e-6 of the total (the decoder's first self-attention, whose single query
     token makes it a constant; the heatmap bias a softmax ignores) is rounding noise in both codes:
     within 1e-6 of the total, absolute. A gradient path the official graph does not have, or one it
