@@ -58,6 +58,14 @@ def _default_fusions_but_convolutions() -> dict:
     return {xla_options.OPTION: types} if xla_options.supported({xla_options.OPTION: types}) else {}
 
 
+def _measured_fast_compile() -> dict:
+    """The suite's fast compiles (`xla_options.fast_compile_options`) less the single LLVM module:
+    the program the tolerances were measured with. Generating it as one module rounds differently,
+    and one of PZ's 1008 gradients at the refined offsets is then 2.2e-3 from the official one,
+    over the 2e-3 it passes with XLA's default split (2026-12-25)."""
+    return {k: v for k, v in xla_options.fast_compile_options().items() if k != "xla_cpu_parallel_codegen_split_count"}
+
+
 def _forced(lz, n_rows: int, n_layers: int, d: int) -> ForcedDraws:
     """The official draws in the seam's layout: dropout call n is image n // (2 * n_layers), decoder
     layer (n // 2) % n_layers, site n % 2 (self then cross attention); prediction rows read the query cell of
@@ -101,7 +109,7 @@ def compute(case, model):
     # co-visibility probabilities are over 1e-3 off), and the suite's fast compiles (conftest.py).
     # Measured on 2 cores: pinned to one core the default program rounded differently and PZ missed
     # these tolerances the same way (docs/TRAINING.md, "Training fidelity")
-    @functools.partial(jax.jit, compiler_options=xla_options.fast_compile_options() | _default_fusions_but_convolutions())
+    @functools.partial(jax.jit, compiler_options=_measured_fast_compile() | _default_fusions_but_convolutions())
     def step(params, rest, batch, forced):
         m = nnx.merge(gd, params, rest)
 
