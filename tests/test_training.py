@@ -27,11 +27,19 @@ def smoke_config(**over):
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    cfg = smoke_config(**{"train.steps": 3})  # checkpoints 2 and 3 (every 2 steps and the last)
+def straight(tmp_path_factory):
+    """A 3-step run of the smoke config: checkpoints 2 and 3 (every 2 steps and the last)."""
+    cfg = smoke_config(**{"train.steps": 3})
     a = tmp_path_factory.mktemp("straight")
-    b = tmp_path_factory.mktemp("resumed")
     train(cfg, a, progress=False)
+    return cfg, a
+
+
+@pytest.fixture(scope="module")
+def runs(straight, tmp_path_factory):
+    """The straight run and the same run interrupted after 2 steps and resumed to 3."""
+    cfg, a = straight
+    b = tmp_path_factory.mktemp("resumed")
     train(cfg, b, progress=False, stop_after=2)  # interrupted after 2 steps ...
     assert Checkpointer(b / "checkpoints").latest_step() == 2
     train(cfg, b, progress=False)  # ... and resumed to 3
@@ -46,6 +54,30 @@ def _restore(cfg, run):
     tx = make_optimizer(cfg.optim)
     _, like = init_state(AdaMatcher(tiny(), rngs=nnx.Rngs(0)), tx)
     return Checkpointer(run / "checkpoints").restore(like, cfg.to_dict())
+
+
+# (the straight run's tests first: the resumed runs' cost falls on the resume test alone)
+@pytest.mark.slow
+def test_tensorboard_scalars_follow_metrics(straight):
+    """With tensorboard installed (the dev extra), the run writes the logged metrics as scalars."""
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    _, a = straight
+    ea = EventAccumulator(str(a / "tensorboard"))
+    ea.Reload()
+    rows = [json.loads(x) for x in (a / "metrics.jsonl").read_text().splitlines()]
+    got = [(e.step, e.value) for e in ea.Scalars("train/loss")]
+    assert got == [(r["step"], pytest.approx(r["loss"], rel=1e-6)) for r in rows if "loss" in r]
+    assert "train/grad_norm" in ea.Tags()["scalars"]
+
+
+@pytest.mark.slow
+def test_gradient_finite_nonzero_and_steps_lower_the_loss(straight):
+    """On ONE synthetic pair, the total loss has finite, non-zero gradients and a few AdamW steps
+    lower it."""
+    cfg, _ = straight
+    steps_on_one_pair(tiny(), cfg.data.images)
 
 
 @pytest.mark.slow
@@ -75,29 +107,6 @@ def test_resume_is_exact(runs):
     lb = [json.loads(x) for x in (b / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in lb] == [1, 2, 3]
     assert [r["loss"] for r in la] == [r["loss"] for r in lb]
-
-
-@pytest.mark.slow
-def test_tensorboard_scalars_follow_metrics(runs):
-    """With tensorboard installed (the dev extra), the run writes the logged metrics as scalars."""
-    pytest.importorskip("tensorboard")
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    cfg, a, _ = runs
-    ea = EventAccumulator(str(a / "tensorboard"))
-    ea.Reload()
-    rows = [json.loads(x) for x in (a / "metrics.jsonl").read_text().splitlines()]
-    got = [(e.step, e.value) for e in ea.Scalars("train/loss")]
-    assert got == [(r["step"], pytest.approx(r["loss"], rel=1e-6)) for r in rows if "loss" in r]
-    assert "train/grad_norm" in ea.Tags()["scalars"]
-
-
-@pytest.mark.slow
-def test_gradient_finite_nonzero_and_steps_lower_the_loss(runs):
-    """On ONE synthetic pair, the total loss has finite, non-zero gradients and a few AdamW steps
-    lower it."""
-    cfg, _, _ = runs
-    steps_on_one_pair(tiny(), cfg.data.images)
 
 
 @pytest.mark.slow
@@ -150,7 +159,7 @@ def test_incompatible_or_corrupt_checkpoint_is_refused(runs, tmp_path):
 
 
 @pytest.mark.slow
-def test_weights_from_a_run_checkpoint(runs, tmp_path, capsys):
+def test_weights_from_a_run_checkpoint(straight, tmp_path, capsys):
     """`RUN@STEP` (and a run still training: its latest checkpoint) load as weights everywhere
     load_official does (Matcher, the CLI's --weights, convert)."""
     import shutil
@@ -158,7 +167,7 @@ def test_weights_from_a_run_checkpoint(runs, tmp_path, capsys):
     from adamatcher_jax.cli import main
     from adamatcher_jax.convert import export_official, load_official
 
-    _, a, _ = runs
+    _, a = straight
 
     def arrays(weights):
         return export_official(load_official(weights))
