@@ -140,6 +140,8 @@ def test_pair_loops_give_the_same_loss_per_pair():
     assert abs(tu["matching"][0] - tu["matching"][1]) > 1e-3 * abs(tu["matching"][0]), tu["matching"]
     with pytest.raises(ValueError, match="pairs must be one of unroll, vmap"):
         training_loss(nnx.merge(gd, params, rest), batch, jax.random.key(3), pairs="scan")
+    with pytest.raises(ValueError, match="needs pairs='unroll'"):
+        training_loss(nnx.merge(gd, params, rest), batch, jax.random.key(3), pairs="vmap", details=True)
 
 
 @pytest.mark.slow

@@ -214,6 +214,8 @@ def training_loss(
     """
     if pairs not in PAIR_LOOPS:
         raise ValueError(f"pairs must be one of {', '.join(PAIR_LOOPS)}, got {pairs!r}")
+    if details and pairs != "unroll":
+        raise ValueError("training_loss(details=True) returns each pair's details: it needs pairs='unroll'")
     check_batch(batch)
     im0 = batch["image0"].astype(jnp.float32)
     im1 = batch["image1"].astype(jnp.float32)
@@ -252,8 +254,6 @@ def training_loss(
     pick = lambda t, i: jax.tree.map(lambda x: x[i], t)  # noqa: E731
     xs = (f8_0, f2_0, f8_1, f2_1, mask0, mask1, sc0, sc1, gts, keys)
     if pairs == "vmap":
-        if details:
-            raise ValueError("training_loss(details=True) returns each pair's details: it needs pairs='unroll'")
         totals, terms, diag = jax.vmap(lambda a, f: body(a, f)[:3])(xs, forced)
     else:
         outs = [body(pick(xs, i), None if forced is None else pick(forced, i)) for i in range(B)]
