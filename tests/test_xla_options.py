@@ -30,7 +30,8 @@ def test_options_follow_platform_opt_out_and_user_flags(monkeypatch):
 
 def test_fast_compile_adds_its_options_on_cpu_only(monkeypatch):
     """ADAMATCHER_JAX_FAST_COMPILE=1 (the test suite sets it): LLVM level 0, no fusion emitters and
-    one codegen module on the CPU (where this XLA knows them), nothing elsewhere; a level the user set in XLA_FLAGS wins."""
+    one codegen module on the CPU (where this XLA knows them), nothing elsewhere; a level the user
+    set in XLA_FLAGS wins."""
     monkeypatch.delenv(xla_options.OPT_OUT, raising=False)
     monkeypatch.setenv("XLA_FLAGS", "")
     for off in ("", "0", "no"):
@@ -46,7 +47,8 @@ def test_fast_compile_adds_its_options_on_cpu_only(monkeypatch):
     monkeypatch.setenv(xla_options.OPT_OUT, "1")
     assert xla_options.compiler_options("cpu") == xla_options.FAST_COMPILE_OPTIONS
     monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=2")
-    assert xla_options.compiler_options("cpu") == {"xla_cpu_use_fusion_emitters": False, "xla_cpu_parallel_codegen_split_count": 1}
+    not_level = {k: v for k, v in xla_options.FAST_COMPILE_OPTIONS.items() if k != "xla_backend_optimization_level"}
+    assert not_level and xla_options.compiler_options("cpu") == not_level
     # the options compile, and the program computes what the default compile does
     x = jax.numpy.linspace(-3.0, 3.0, 4096).reshape(64, 64)
 
@@ -62,7 +64,7 @@ def test_fast_compile_adds_its_options_on_cpu_only(monkeypatch):
     monkeypatch.setattr(jax, "jit", spy)
     fast = xla_options.jit(f)
     monkeypatch.setattr(jax, "jit", real)
-    assert seen == [{"xla_cpu_use_fusion_emitters": False, "xla_cpu_parallel_codegen_split_count": 1}]
+    assert seen == [not_level]
     np.testing.assert_allclose(np.asarray(fast(x)), np.asarray(jax.jit(f)(x)), rtol=1e-6)
 
 
